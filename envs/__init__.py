@@ -1,0 +1,1 @@
+"""The project's own environments, shipped as ``ppo_jax.envs``."""

@@ -1,0 +1,1 @@
+"""ppo-jax: Proximal Policy Optimization as pure JAX functions."""
