@@ -1,1 +1,24 @@
-"""ppo-jax: Proximal Policy Optimization as pure JAX functions."""
+"""ppo-jax: Proximal Policy Optimization as pure JAX functions, on Brax and MuJoCo MJX.
+
+The public API (see DESIGN.md): advantage estimation, the surrogate losses, the config, and
+the compiled training functions.
+"""
+
+from ppo_jax.config import PRESETS, Hyperparams, PPOConfig, make_config
+from ppo_jax.gae import gae, rewards_to_go
+from ppo_jax.losses import adapt_kl_beta, policy_loss, value_loss
+from ppo_jax.rollout import Transition
+from ppo_jax.train import (
+    TrainState,
+    init,
+    make_train,
+    make_update_step,
+    ppo_update,
+    ppo_update_fn,
+)
+
+__all__ = [
+    "PRESETS", "Hyperparams", "PPOConfig", "TrainState", "Transition", "adapt_kl_beta", "gae",
+    "init", "make_config", "make_train", "make_update_step", "policy_loss", "ppo_update",
+    "ppo_update_fn", "rewards_to_go", "value_loss",
+]

@@ -1,0 +1,258 @@
+"""Run configuration: one frozen, validated dataclass, its traced hyperparameters, and presets.
+
+A `PPOConfig` has two kinds of field. Static fields fix shapes and code paths (number of
+environments, unroll length, network sizes, the objective); changing one means a new compile.
+Traced fields are coefficients (learning rate, gamma, lambda, clip epsilon, ...); they are
+copied into a `Hyperparams` pytree that lives in the train state, so one compiled program can
+be vmapped over many settings of them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+
+OBJECTIVES = ("pg", "cpi", "clip", "kl")
+RESETS = ("random", "cached")
+ACTIVATIONS = ("tanh", "relu", "elu", "silu", "swish")
+BACKENDS = ("generalized", "mjx", "positional", "spring")
+
+
+def _field(default: Any, help: str, **kwargs: Any) -> Any:
+    return dataclasses.field(default=default, metadata={"help": help, **kwargs})
+
+
+class Hyperparams(NamedTuple):
+    """The traced coefficients of a run: float32 scalars (or a leading sweep axis under vmap)."""
+
+    learning_rate: jnp.ndarray
+    gamma: jnp.ndarray
+    gae_lambda: jnp.ndarray
+    clip_eps: jnp.ndarray
+    kl_target: jnp.ndarray
+    entropy_coef: jnp.ndarray
+    value_coef: jnp.ndarray
+    value_clip_eps: jnp.ndarray
+    max_grad_norm: jnp.ndarray
+    reward_scaling: jnp.ndarray
+
+
+TRACED_FIELDS = Hyperparams._fields + ("kl_beta",)
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """Everything that defines a PPO run. Frozen; validated on construction."""
+
+    # Environment.
+    env: str = _field("pendulum", "environment name: one of ours (pendulum, cartpole, ...) or "
+                      "brax/<name>, optionally brax/<name>?backend=mjx")
+    backend: str | None = _field(None, "physics backend for Brax envs (generalized, mjx, "
+                                 "positional, spring); default: the env's own")
+    episode_length: int | None = _field(None, "time limit in env steps (truncation); default: "
+                                        "the env's own (1000 for Brax envs)")
+    reset: str = _field("random", "auto-reset: 'random' draws a fresh start state each "
+                        "episode, 'cached' restarts every env slot from its first state")
+    action_repeat: int = _field(1, "repeat each action this many env steps")
+    nan_termination: bool = _field(True, "end an episode whose physics turns non-finite as "
+                                   "terminated (counted in the metrics) instead of poisoning "
+                                   "the batch")
+    # Shapes of an iteration.
+    num_envs: int = _field(16, "parallel environments (actors), N")
+    unroll_length: int = _field(128, "steps each actor runs per iteration, T")
+    num_minibatches: int = _field(4, "minibatches per epoch; N*T must divide by it")
+    num_epochs: int = _field(10, "epochs of minibatch SGD per iteration, K")
+    total_steps: int = _field(1_000_000, "environment steps of the whole run")
+    # Objective.
+    objective: str = _field("clip", "surrogate: pg (vanilla policy gradient), cpi (unclipped "
+                            "ratio), clip (clipped ratio), kl (KL penalty)")
+    clip_eps: float = _field(0.2, "clip range epsilon of the clip objective")
+    kl_beta: float = _field(1.0, "KL penalty coefficient beta (the start value when adaptive)")
+    kl_target: float | None = _field(None, "adaptive KL: target d_targ; beta halves when "
+                                     "KL < d_targ/1.5 and doubles when KL > 1.5 d_targ. "
+                                     "None keeps beta fixed")
+    entropy_coef: float = _field(0.0, "entropy bonus coefficient")
+    value_coef: float = _field(0.5, "value loss coefficient")
+    clip_value: bool = _field(False, "clip the value loss around the old value predictions")
+    value_clip_eps: float = _field(0.2, "clip range of the clipped value loss")
+    # Optimisation.
+    learning_rate: float = _field(3e-4, "Adam learning rate")
+    adam_eps: float = _field(1e-5, "Adam epsilon")
+    anneal_lr: bool = _field(False, "decay the learning rate linearly to 0 over the run")
+    max_grad_norm: float = _field(0.5, "global gradient-norm clip; 0 or less turns it off")
+    gamma: float = _field(0.99, "discount factor")
+    gae_lambda: float = _field(0.95, "GAE lambda")
+    # Implementation details.
+    normalize_observations: bool = _field(True, "running mean/std observation normalisation")
+    obs_clip: float = _field(10.0, "clip normalised observations to [-obs_clip, obs_clip]")
+    normalize_rewards: bool = _field(True, "scale rewards by the running std of the "
+                                     "discounted return")
+    reward_clip: float = _field(10.0, "clip scaled rewards to [-reward_clip, reward_clip]")
+    reward_scaling: float = _field(1.0, "constant multiplier on rewards (Brax's reward_scaling)")
+    normalize_advantages: bool = _field(True, "normalise advantages per minibatch")
+    # Networks.
+    policy_hidden: tuple[int, ...] = _field((64, 64), "policy MLP hidden sizes")
+    value_hidden: tuple[int, ...] = _field((64, 64), "value MLP hidden sizes")
+    activation: str = _field("tanh", "hidden activation: tanh, relu, elu, silu, swish")
+    squash: bool = _field(False, "tanh-squashed Gaussian policy (log-prob corrected); "
+                          "otherwise a plain Gaussian whose actions are clipped to the range")
+    init_log_std: float = _field(0.0, "initial state-independent log std")
+    # Run.
+    seed: int = _field(0, "random seed")
+    devices: int | None = _field(None, "devices to spread the environments over; "
+                                 "default all local devices")
+    log_every: int = _field(1, "iterations between metric lines")
+    eval_every: int = _field(0, "iterations between deterministic evaluations (0: never)")
+    eval_episodes: int = _field(16, "episodes per evaluation (run in parallel)")
+    checkpoint_every: int = _field(0, "iterations between checkpoints (0: only at the end)")
+    keep_checkpoints: int = _field(3, "checkpoints to keep")
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    # Derived quantities.
+    @property
+    def batch_size(self) -> int:
+        """Transitions per iteration, N*T."""
+        return self.num_envs * self.unroll_length
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.batch_size // self.num_minibatches
+
+    @property
+    def num_iterations(self) -> int:
+        """Iterations in the run: total_steps rounded up to whole batches."""
+        return max(1, math.ceil(self.total_steps / (self.batch_size * self.action_repeat)))
+
+    @property
+    def adaptive_kl(self) -> bool:
+        return self.objective == "kl" and self.kl_target is not None
+
+    def hyperparams(self) -> Hyperparams:
+        """The traced coefficients as float32 scalars."""
+        values = {name: getattr(self, name) for name in Hyperparams._fields}
+        if values["kl_target"] is None:
+            values["kl_target"] = 0.0
+        return Hyperparams(**{k: jnp.asarray(v, jnp.float32) for k, v in values.items()})
+
+    def replace(self, **changes: Any) -> PPOConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PPOConfig:
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(known))
+        if unknown:
+            raise ValueError(f"unknown config field(s): {', '.join(unknown)}")
+        values = dict(data)
+        for name in ("policy_hidden", "value_hidden"):
+            if name in values and values[name] is not None:
+                values[name] = tuple(values[name])
+        return cls(**values)
+
+
+def _check(ok: bool, field: str, message: str) -> None:
+    if not ok:
+        raise ValueError(f"{field}: {message}")
+
+
+def validate(config: PPOConfig) -> None:
+    """Raise ValueError naming the first bad field and what it allows."""
+    c = config
+    _check(c.objective in OBJECTIVES, "objective",
+           f"unknown objective {c.objective!r}; choose one of: {', '.join(OBJECTIVES)}")
+    _check(c.reset in RESETS, "reset", f"got {c.reset!r}; choose one of: {', '.join(RESETS)}")
+    _check(c.activation in ACTIVATIONS, "activation",
+           f"got {c.activation!r}; choose one of: {', '.join(ACTIVATIONS)}")
+    _check(c.backend is None or c.backend in BACKENDS, "backend",
+           f"got {c.backend!r}; choose one of: {', '.join(BACKENDS)}")
+    _check(isinstance(c.env, str) and bool(c.env), "env", "must be a non-empty name")
+    for name in ("num_envs", "unroll_length", "num_minibatches", "num_epochs", "total_steps",
+                 "action_repeat", "log_every", "eval_episodes", "keep_checkpoints"):
+        value = getattr(c, name)
+        _check(isinstance(value, int) and not isinstance(value, bool) and value > 0, name,
+               f"must be a positive integer, got {value!r}")
+    for name in ("eval_every", "checkpoint_every", "seed"):
+        value = getattr(c, name)
+        _check(isinstance(value, int) and value >= 0, name,
+               f"must be a non-negative integer, got {value!r}")
+    if c.episode_length is not None:
+        _check(isinstance(c.episode_length, int) and c.episode_length > 0, "episode_length",
+               f"must be a positive integer or None, got {c.episode_length!r}")
+    if c.devices is not None:
+        _check(isinstance(c.devices, int) and c.devices > 0, "devices",
+               f"must be a positive integer or None, got {c.devices!r}")
+    _check(c.batch_size % c.num_minibatches == 0, "num_minibatches",
+           f"the batch num_envs*unroll_length = {c.num_envs}*{c.unroll_length} = "
+           f"{c.batch_size} does not divide into {c.num_minibatches} minibatches")
+    for name in ("gamma", "gae_lambda"):
+        value = getattr(c, name)
+        _check(_is_number(value) and 0.0 <= value <= 1.0, name,
+               f"must lie in [0, 1], got {value!r}")
+    _check(_is_number(c.learning_rate) and c.learning_rate > 0, "learning_rate",
+           f"must be positive, got {c.learning_rate!r}")
+    for name in ("adam_eps", "obs_clip", "reward_clip", "reward_scaling", "clip_eps",
+                 "value_clip_eps"):
+        value = getattr(c, name)
+        _check(_is_number(value) and value > 0, name, f"must be positive, got {value!r}")
+    for name in ("kl_beta", "entropy_coef", "value_coef"):
+        value = getattr(c, name)
+        _check(_is_number(value) and value >= 0, name, f"must be non-negative, got {value!r}")
+    _check(_is_number(c.max_grad_norm), "max_grad_norm", f"must be a number, got "
+           f"{c.max_grad_norm!r}")
+    _check(_is_number(c.init_log_std), "init_log_std", "must be a finite number")
+    if c.kl_target is not None:
+        _check(_is_number(c.kl_target) and c.kl_target > 0, "kl_target",
+               f"must be positive or None, got {c.kl_target!r}")
+    for name in ("policy_hidden", "value_hidden"):
+        sizes = getattr(c, name)
+        _check(isinstance(sizes, tuple) and all(isinstance(s, int) and s > 0 for s in sizes),
+               name, f"must be a tuple of positive integers, got {sizes!r}")
+
+
+def _is_number(value: Any) -> bool:
+    return (isinstance(value, (int, float)) and not isinstance(value, bool)
+            and math.isfinite(value))
+
+
+# Presets: named starting points; any field can still be overridden.
+PRESETS: dict[str, dict[str, Any]] = {
+    # The paper's MuJoCo settings (Schulman et al. 2017, Table 3): one actor, horizon 2048,
+    # Adam 3e-4, 10 epochs, minibatch 64, gamma 0.99, lambda 0.95, clip 0.2, 64-64 tanh
+    # policy with state-independent log std, separate value net, no entropy bonus.
+    "paper": dict(
+        num_envs=1, unroll_length=2048, num_minibatches=32, num_epochs=10,
+        learning_rate=3e-4, gamma=0.99, gae_lambda=0.95, objective="clip", clip_eps=0.2,
+        entropy_coef=0.0, total_steps=1_000_000, policy_hidden=(64, 64),
+        value_hidden=(64, 64), activation="tanh",
+    ),
+    # Pendulum on a laptop CPU: 16 actors x 128 steps, 4 minibatches of 512.
+    "pendulum": dict(
+        env="pendulum", num_envs=16, unroll_length=128, num_minibatches=4, num_epochs=10,
+        learning_rate=1e-3, gamma=0.95, gae_lambda=0.95, objective="clip", clip_eps=0.2,
+        entropy_coef=0.0, total_steps=300_000, anneal_lr=True, log_every=10,
+    ),
+}
+
+
+def make_config(preset: str | None = None, **overrides: Any) -> PPOConfig:
+    """Build a validated config from a preset and field overrides.
+
+    Raises:
+      ValueError: for an unknown preset or field, or an invalid value.
+    """
+    values: dict[str, Any] = {}
+    if preset is not None:
+        if preset not in PRESETS:
+            raise ValueError(f"preset: unknown preset {preset!r}; choose one of: "
+                             f"{', '.join(sorted(PRESETS))}")
+        values.update(PRESETS[preset])
+    values.update(overrides)
+    return PPOConfig.from_dict(values)

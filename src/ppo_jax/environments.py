@@ -1,0 +1,237 @@
+"""Environment registry and the wrappers a PPO rollout needs.
+
+Names: our own envs (`pendulum`, `cartpole`, ...; see `ppo_jax.envs`) and Brax's
+(`brax/ant`, optionally `brax/ant?backend=mjx`). All follow Brax's `Env` interface.
+
+`make_env` stacks our wrappers on the raw env, innermost first:
+
+- `NanGuard`: a step whose observation or reward is not finite ends the episode as
+  terminated, with zero reward and a zero final observation, and is counted;
+- `EpisodeLimit`: ends an episode at the time limit and marks it as a truncation, kept apart
+  from termination (`info["truncation"]`);
+- `AutoReset`: restarts finished episodes, either from a fresh random start (`"random"`) or
+  from the env slot's first state (`"cached"`), and keeps the true final observation in
+  `info["final_obs"]` so GAE bootstraps from it, never from the reset observation;
+- `EpisodeStats`: accumulates the return and length of the running episode and reports them
+  in `info` on the step where it ends.
+
+After the stack, `state.done` is 1 at every episode end; `state.info["truncation"]` says which
+ends were time limits; termination is `done * (1 - truncation)`.
+"""
+
+from __future__ import annotations
+
+import urllib.parse
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State, Wrapper
+
+from ppo_jax import envs as own_envs
+
+BRAX_PREFIX = "brax/"
+BRAX_DEFAULT_EPISODE_LENGTH = 1000
+# Brax 0.14.2's own swimmer breaks on current JAX and has no mjx backend: ours replaces it.
+BRAX_REPLACED_BY_OURS = {"swimmer": "swimmer"}
+
+
+def brax_env_names() -> list[str]:
+    from brax import envs as brax_envs  # slow import: only when a Brax env is asked for
+
+    return sorted(brax_envs._envs)  # noqa: SLF001 - Brax exposes no public listing
+
+
+def parse_env_name(name: str, backend: str | None = None) -> tuple[str, str | None]:
+    """Splits `brax/ant?backend=mjx` into (`brax/ant`, `mjx`); checks the two agree."""
+    base, _, query = name.partition("?")
+    options = urllib.parse.parse_qs(query) if query else {}
+    unknown = sorted(set(options) - {"backend"})
+    if unknown:
+        raise ValueError(f"env: unknown option(s) {', '.join(unknown)} in {name!r}; "
+                         "the only option is backend")
+    named_backend = options.get("backend", [None])[-1]
+    if named_backend and backend and named_backend != backend:
+        raise ValueError(f"env: {name!r} names backend {named_backend!r} but backend is "
+                         f"{backend!r}")
+    return base, named_backend or backend
+
+
+def make_base_env(name: str, backend: str | None = None) -> Env:
+    """The raw env by name, without our wrappers.
+
+    Raises:
+      ValueError: naming the env and the choices when the name is unknown.
+    """
+    base, backend = parse_env_name(name, backend)
+    if base.startswith(BRAX_PREFIX):
+        brax_name = base[len(BRAX_PREFIX):]
+        if brax_name in BRAX_REPLACED_BY_OURS:
+            return own_envs.make(BRAX_REPLACED_BY_OURS[brax_name],
+                                 **({"backend": backend} if backend else {}))
+        names = brax_env_names()
+        if brax_name not in names:
+            raise ValueError(f"env: unknown environment {name!r}; choose one of: "
+                             f"{', '.join(sorted(own_envs.ENVS))}, "
+                             f"{', '.join(BRAX_PREFIX + n for n in names)}")
+        from brax import envs as brax_envs
+
+        return brax_envs.get_environment(brax_name, **({"backend": backend} if backend else {}))
+    if base not in own_envs.ENVS:
+        raise ValueError(f"env: unknown environment {name!r}; choose one of: "
+                         f"{', '.join(sorted(own_envs.ENVS))}, or brax/<name> for Brax's "
+                         "(e.g. brax/ant)")
+    return own_envs.make(base, **({"backend": backend} if backend else {}))
+
+
+def default_episode_length(env: Env) -> int:
+    return int(getattr(env.unwrapped, "default_episode_length", BRAX_DEFAULT_EPISODE_LENGTH))
+
+
+def action_range(env: Env) -> tuple[float, float]:
+    """The valid action bounds: the env's own, or Brax's [-1, 1]."""
+    low, high = getattr(env.unwrapped, "action_range", (-1.0, 1.0))
+    return float(low), float(high)
+
+
+def make_env(name: str, *, backend: str | None = None, episode_length: int | None = None,
+             reset: str = "random", nan_termination: bool = True) -> Env:
+    """The env `name` inside our wrapper stack (see the module docstring)."""
+    env = make_base_env(name, backend)
+    length = episode_length or default_episode_length(env)
+    if nan_termination:
+        env = NanGuard(env)
+    env = EpisodeLimit(env, length)
+    env = AutoReset(env, reset)
+    return EpisodeStats(env)
+
+
+def make_env_from_config(config: Any, **overrides: Any) -> Env:
+    kwargs = dict(backend=config.backend, episode_length=config.episode_length,
+                  reset=config.reset, nan_termination=config.nan_termination)
+    kwargs.update(overrides)
+    return make_env(config.env, **kwargs)
+
+
+def _as_float(x: Any) -> jax.Array:
+    return jnp.asarray(x, jnp.float32)
+
+
+class NanGuard(Wrapper):
+    """Ends an episode as terminated when its obs or reward turns non-finite."""
+
+    def reset(self, rng: jax.Array) -> State:
+        state = self.env.reset(rng)
+        return state.replace(reward=_as_float(state.reward), done=_as_float(state.done),
+                             info={**state.info, "nan": jnp.zeros((), jnp.float32)})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        state = self.env.step(state, action)
+        finite = jnp.all(jnp.isfinite(state.obs)) & jnp.isfinite(state.reward)
+        return state.replace(
+            obs=jnp.where(finite, state.obs, 0.0),
+            reward=jnp.where(finite, _as_float(state.reward), 0.0),
+            done=jnp.where(finite, _as_float(state.done), 1.0),
+            info={**state.info, "nan": 1.0 - finite.astype(jnp.float32)},
+        )
+
+
+class EpisodeLimit(Wrapper):
+    """Cuts episodes at `episode_length` steps and marks the cut as a truncation."""
+
+    def __init__(self, env: Env, episode_length: int):
+        super().__init__(env)
+        self.episode_length = int(episode_length)
+
+    def reset(self, rng: jax.Array) -> State:
+        state = self.env.reset(rng)
+        info = {**state.info, "steps": jnp.zeros((), jnp.int32),
+                "truncation": jnp.zeros((), jnp.float32)}
+        info.setdefault("nan", jnp.zeros((), jnp.float32))
+        return state.replace(reward=_as_float(state.reward), done=_as_float(state.done),
+                             info=info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        state = self.env.step(state, action)
+        steps = state.info["steps"] + 1
+        terminated = _as_float(state.done)
+        truncated = jnp.where(steps >= self.episode_length, 1.0 - terminated, 0.0)
+        info = {**state.info, "steps": steps, "truncation": truncated}
+        info.setdefault("nan", jnp.zeros((), jnp.float32))
+        return state.replace(reward=_as_float(state.reward),
+                             done=jnp.maximum(terminated, truncated), info=info)
+
+
+class AutoReset(Wrapper):
+    """Restarts finished episodes; keeps the true final observation in `info["final_obs"]`.
+
+    `mode="random"` draws a fresh start state for every new episode (from a per-env key in
+    `info["reset_key"]`); `mode="cached"` restarts each env slot from its own first state,
+    which is cheaper (no reset computation) but replays the same start forever.
+    """
+
+    def __init__(self, env: Env, mode: str = "random"):
+        super().__init__(env)
+        if mode not in ("random", "cached"):
+            raise ValueError(f"reset: got {mode!r}; choose one of: random, cached")
+        self.mode = mode
+
+    def reset(self, rng: jax.Array) -> State:
+        key, reset_key = jax.random.split(rng)
+        state = self.env.reset(key)
+        info = {**state.info, "final_obs": state.obs}
+        if self.mode == "random":
+            info["reset_key"] = reset_key
+        else:
+            info["first_pipeline_state"] = state.pipeline_state
+            info["first_obs"] = state.obs
+        return state.replace(info=info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        own_keys = ("final_obs", "reset_key", "first_pipeline_state", "first_obs")
+        own = {key: state.info[key] for key in own_keys if key in state.info}
+        inner_info = {k: v for k, v in state.info.items() if k not in own_keys}
+        stepped = self.env.step(state.replace(info=inner_info), action)
+        if self.mode == "random":
+            next_key, key = jax.random.split(own["reset_key"])
+            fresh = self.env.reset(key)
+            start_pipeline_state, start_obs = fresh.pipeline_state, fresh.obs
+            own["reset_key"] = next_key
+        else:
+            start_pipeline_state, start_obs = own["first_pipeline_state"], own["first_obs"]
+        done = stepped.done > 0
+        pipeline_state = jax.tree.map(lambda a, b: jnp.where(done, a, b),
+                                      start_pipeline_state, stepped.pipeline_state)
+        info = {**stepped.info, **own, "final_obs": stepped.obs,
+                "steps": jnp.where(done, 0, stepped.info["steps"])}
+        return stepped.replace(pipeline_state=pipeline_state,
+                               obs=jnp.where(done, start_obs, stepped.obs), info=info)
+
+
+class EpisodeStats(Wrapper):
+    """Tracks the running episode's return and length; reports them where it ends."""
+
+    def reset(self, rng: jax.Array) -> State:
+        state = self.env.reset(rng)
+        zero = jnp.zeros((), jnp.float32)
+        return state.replace(info={**state.info, "episode_return": zero,
+                                   "episode_length": zero, "ended_return": zero,
+                                   "ended_length": zero})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        info = dict(state.info)
+        running_return = info.pop("episode_return") + 0.0
+        running_length = info.pop("episode_length") + 0.0
+        for key in ("ended_return", "ended_length"):
+            info.pop(key)
+        stepped = self.env.step(state.replace(info=info), action)
+        total_return = running_return + stepped.reward
+        total_length = running_length + 1.0
+        done = stepped.done
+        return stepped.replace(info={
+            **stepped.info,
+            "episode_return": jnp.where(done > 0, 0.0, total_return),
+            "episode_length": jnp.where(done > 0, 0.0, total_length),
+            "ended_return": total_return,
+            "ended_length": total_length,
+        })

@@ -1,0 +1,82 @@
+"""Advantage estimation: generalized advantage estimation and Monte-Carlo returns.
+
+All functions are time-major: inputs are `[T, ...]` (any batch shape after time), pure, and
+jit/vmap-able. They are written as reverse `lax.scan`s.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def gae(rewards: jax.Array, values: jax.Array, bootstrap_values: jax.Array,
+        terminations: jax.Array, truncations: jax.Array, *, gamma: float | jax.Array,
+        lam: float | jax.Array) -> tuple[jax.Array, jax.Array]:
+    """GAE(gamma, lambda) advantages and value targets.
+
+    Truncation is kept apart from termination: a truncated step still bootstraps from the
+    value of its true final observation, but the advantage recursion stops there because the
+    next row of the batch belongs to a new episode.
+
+    Args:
+      rewards: `[T, ...]` reward of step t.
+      values: `[T, ...]` V(s_t).
+      bootstrap_values: `[T, ...]` V(s'_t) of the TRUE next observation of step t (the final
+        observation when the episode ended at t, never the reset observation).
+      terminations: `[T, ...]` 1 where s'_t is terminal (no future reward), else 0.
+      truncations: `[T, ...]` 1 where the episode was cut at t (time limit), else 0.
+      gamma: discount.
+      lam: GAE lambda.
+
+    Returns:
+      `(advantages, returns)`, both `[T, ...]`, with `returns = advantages + values`.
+    """
+    rewards, values, bootstrap_values = (jnp.asarray(x) for x in
+                                         (rewards, values, bootstrap_values))
+    _check_same_shape(rewards=rewards, values=values, bootstrap_values=bootstrap_values,
+                      terminations=terminations, truncations=truncations)
+    terminations = jnp.asarray(terminations, rewards.dtype)
+    truncations = jnp.asarray(truncations, rewards.dtype)
+    deltas = rewards + gamma * (1.0 - terminations) * bootstrap_values - values
+    # The recursion is cut at every episode boundary, terminal or truncated.
+    continues = (1.0 - jnp.maximum(terminations, truncations)) * gamma * lam
+
+    def backward(next_advantage, inputs):
+        delta, cont = inputs
+        advantage = delta + cont * next_advantage
+        return advantage, advantage
+
+    _, advantages = jax.lax.scan(backward, jnp.zeros_like(deltas[0]), (deltas, continues),
+                                 reverse=True)
+    return advantages, advantages + values
+
+
+def rewards_to_go(rewards: jax.Array, dones: jax.Array, *, gamma: float | jax.Array
+                  ) -> jax.Array:
+    """Discounted Monte-Carlo return of each step within its episode: `[T, ...]`.
+
+    `G_t = r_t + gamma * (1 - done_t) * G_{t+1}`; the return of an episode still running at
+    the end of the batch is the partial sum (no bootstrap), as in REINFORCE.
+    """
+    rewards = jnp.asarray(rewards)
+    _check_same_shape(rewards=rewards, dones=dones)
+    continues = gamma * (1.0 - jnp.asarray(dones, rewards.dtype))
+
+    def backward(next_return, inputs):
+        reward, cont = inputs
+        ret = reward + cont * next_return
+        return ret, ret
+
+    _, returns = jax.lax.scan(backward, jnp.zeros_like(rewards[0]), (rewards, continues),
+                              reverse=True)
+    return returns
+
+
+def _check_same_shape(**arrays: jax.Array) -> None:
+    shapes = {name: jnp.shape(x) for name, x in arrays.items()}
+    first = next(iter(shapes.values()))
+    if len(first) < 1:
+        raise ValueError(f"expected time-major arrays [T, ...], got shapes {shapes}")
+    if any(shape != first for shape in shapes.values()):
+        raise ValueError(f"all inputs must have the same [T, ...] shape, got {shapes}")

@@ -1,0 +1,133 @@
+"""The surrogate objectives of the paper, the value loss, and the combined PPO loss.
+
+Every function returns a quantity to MINIMISE: the negative of the paper's objective.
+One function serves all objectives, switched by the static `objective` string.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ppo_jax import distributions
+from ppo_jax.config import OBJECTIVES
+
+
+def policy_loss(log_prob: jax.Array, old_log_prob: jax.Array, advantages: jax.Array, *,
+                objective: str, clip_eps: float | jax.Array = 0.2,
+                kl: jax.Array | None = None, beta: float | jax.Array = 1.0) -> jax.Array:
+    """The surrogate loss of `objective`, averaged over all elements.
+
+    Args:
+      log_prob: `[...]` log pi(a|s) under the policy being optimised.
+      old_log_prob: `[...]` log pi_old(a|s) under the policy that collected the data.
+      advantages: `[...]` advantage estimates A.
+      objective: "pg" (-mean(log_prob * A)), "cpi" (-mean(r A)), "clip"
+        (-mean(min(r A, clip(r, 1-eps, 1+eps) A))) or "kl" (-mean(r A - beta KL)),
+        where r = exp(log_prob - old_log_prob).
+      clip_eps: epsilon of "clip".
+      kl: `[...]` KL[pi_old(.|s), pi(.|s)] per sample; required by "kl".
+      beta: KL penalty coefficient of "kl".
+
+    Returns:
+      A scalar loss.
+    """
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective: unknown objective {objective!r}; choose one of: "
+                         f"{', '.join(OBJECTIVES)}")
+    if objective == "pg":
+        return -jnp.mean(log_prob * advantages)
+    ratio = jnp.exp(log_prob - old_log_prob)
+    if objective == "cpi":
+        return -jnp.mean(ratio * advantages)
+    if objective == "clip":
+        clipped = jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps)
+        return -jnp.mean(jnp.minimum(ratio * advantages, clipped * advantages))
+    if kl is None:
+        raise ValueError("objective 'kl' needs the per-sample kl")
+    return -jnp.mean(ratio * advantages - beta * kl)
+
+
+def adapt_kl_beta(beta: float | jax.Array, kl_mean: float | jax.Array,
+                  kl_target: float | jax.Array) -> jax.Array:
+    """The paper's adaptive KL coefficient rule, applied after each policy update.
+
+    d < d_targ / 1.5 -> beta / 2; d > d_targ * 1.5 -> beta * 2; otherwise unchanged.
+    """
+    beta = jnp.asarray(beta, jnp.float32)
+    beta = jnp.where(kl_mean < kl_target / 1.5, beta / 2.0, beta)
+    return jnp.where(kl_mean > kl_target * 1.5, beta * 2.0, beta)
+
+
+def value_loss(values: jax.Array, returns: jax.Array, old_values: jax.Array | None = None,
+               clip_eps: float | jax.Array | None = None) -> jax.Array:
+    """0.5 * mean squared error to the returns; clipped around `old_values` when given."""
+    unclipped = (values - returns) ** 2
+    if old_values is None or clip_eps is None:
+        return 0.5 * jnp.mean(unclipped)
+    clipped_values = old_values + jnp.clip(values - old_values, -clip_eps, clip_eps)
+    return 0.5 * jnp.mean(jnp.maximum(unclipped, (clipped_values - returns) ** 2))
+
+
+class Minibatch(NamedTuple):
+    """What the loss needs of each sample; every field is `[B, ...]`."""
+
+    obs: jax.Array            # [B, obs_dim], already normalised
+    raw_actions: jax.Array    # [B, action_dim], pre-squash / pre-clip sample
+    log_probs: jax.Array      # [B] log pi_old
+    old_means: jax.Array      # [B, action_dim] mean of pi_old
+    old_log_stds: jax.Array   # [B, action_dim] log std of pi_old
+    values: jax.Array         # [B] V_old(s)
+    advantages: jax.Array     # [B]
+    returns: jax.Array        # [B] value targets
+
+
+def ppo_loss(params: Any, minibatch: Minibatch, hyper: Any, beta: jax.Array, *,
+             networks: Any, config: Any) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """The total loss of one minibatch and its diagnostics.
+
+    total = policy_loss + value_coef * value_loss - entropy_coef * entropy.
+
+    Args:
+      params: `networks.Params`.
+      minibatch: a `Minibatch`.
+      hyper: `config.Hyperparams` (traced coefficients).
+      beta: the current KL coefficient.
+      networks: `networks.Networks` (static).
+      config: the `PPOConfig` (static switches).
+
+    Returns:
+      `(loss, metrics)` with scalar metrics.
+    """
+    mean, log_std = networks.policy.apply(params.policy, minibatch.obs)
+    log_std = jnp.broadcast_to(log_std, mean.shape)
+    log_prob = distributions.log_prob(minibatch.raw_actions, mean, log_std, config.squash)
+    kl = distributions.kl(minibatch.old_means, minibatch.old_log_stds, mean, log_std)
+    advantages = minibatch.advantages
+    if config.normalize_advantages:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    pi_loss = policy_loss(log_prob, minibatch.log_probs, advantages,
+                          objective=config.objective, clip_eps=hyper.clip_eps, kl=kl, beta=beta)
+
+    values = networks.value.apply(params.value, minibatch.obs)
+    v_loss = value_loss(values, minibatch.returns,
+                        minibatch.values if config.clip_value else None,
+                        hyper.value_clip_eps if config.clip_value else None)
+    entropy = jnp.mean(distributions.entropy(log_std))
+    total = pi_loss + hyper.value_coef * v_loss - hyper.entropy_coef * entropy
+
+    log_ratio = log_prob - minibatch.log_probs
+    ratio = jnp.exp(log_ratio)
+    metrics = {
+        "total_loss": total,
+        "policy_loss": pi_loss,
+        "value_loss": v_loss,
+        "entropy": entropy,
+        "approx_kl": jnp.mean((ratio - 1.0) - log_ratio),
+        "kl": jnp.mean(kl),
+        "clip_fraction": jnp.mean((jnp.abs(ratio - 1.0) > hyper.clip_eps).astype(jnp.float32)),
+        "ratio_mean": jnp.mean(ratio),
+    }
+    return total, metrics

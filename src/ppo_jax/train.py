@@ -1,0 +1,321 @@
+"""The train state, the PPO update (SGD phase), the compiled iteration and the whole run.
+
+    update_step(state):
+      rollout   lax.scan over T of (policy sample -> vmapped env.step)
+      rewards   scaled by the running std of the discounted return
+      ppo_update: values -> GAE -> K epochs x M shuffled minibatches -> adapt beta
+                  -> observation statistics
+
+Everything is a pure function of an explicit `TrainState`; the config is static.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+from brax.envs.base import Env, State
+
+from ppo_jax import distributions, environments, losses, normalization
+from ppo_jax.config import Hyperparams, PPOConfig
+from ppo_jax.gae import gae as compute_gae
+from ppo_jax.networks import Networks, Params, make_networks
+from ppo_jax.rollout import EpisodeSums, Transition, policy_action, rollout
+
+
+@flax.struct.dataclass
+class TrainState:
+    """Everything a run needs to continue exactly. A pytree; holds no Python state.
+
+    Env steps so far are `iteration * config.batch_size`: computed on the host, so the count
+    cannot overflow int32.
+    """
+
+    params: Params
+    opt_state: optax.OptState
+    obs_stats: normalization.RunningStats
+    return_stats: normalization.RunningStats  # of the discounted return, for reward scaling
+    discounted_return: jax.Array              # [B] running discounted return per env
+    kl_beta: jax.Array                        # current KL coefficient
+    hyper: Hyperparams                        # traced coefficients of this run
+    env_state: State                          # batched env state; obs are the current obs
+    key: jax.Array
+    iteration: jax.Array                      # int32 iterations done
+
+
+def _optimizer(config: PPOConfig) -> optax.GradientTransformation:
+    # The learning rate and gradient clip are applied by hand in `_sgd_step` so that both
+    # stay traced (vmappable); Adam itself has only the static epsilon.
+    return optax.scale_by_adam(eps=config.adam_eps)
+
+
+def _env(config: PPOConfig) -> Env:
+    return environments.make_env_from_config(config)
+
+
+def init(config: PPOConfig, key: jax.Array, hyper: Hyperparams | None = None) -> TrainState:
+    """A fresh train state: networks, optimizer, statistics and `num_envs` reset envs.
+
+    Args:
+      config: the run's config.
+      key: PRNG key.
+      hyper: traced coefficients; default `config.hyperparams()`.
+    """
+    env = _env(config)
+    networks = make_networks(config, env.action_size)
+    key, net_key, env_key = jax.random.split(key, 3)
+    env_state = jax.vmap(env.reset)(jax.random.split(env_key, config.num_envs))
+    obs_dim = env_state.obs.shape[-1]
+    params = networks.init(net_key, obs_dim)
+    hyper = config.hyperparams() if hyper is None else hyper
+    return TrainState(
+        params=params,
+        opt_state=_optimizer(config).init(params),
+        obs_stats=normalization.init((obs_dim,)),
+        return_stats=normalization.init(()),
+        discounted_return=jnp.zeros((config.num_envs,), jnp.float32),
+        kl_beta=jnp.asarray(config.kl_beta, jnp.float32),
+        hyper=hyper,
+        env_state=env_state,
+        key=key,
+        iteration=jnp.zeros((), jnp.int32),
+    )
+
+
+def _learning_rate(state: TrainState, config: PPOConfig) -> jax.Array:
+    if not config.anneal_lr:
+        return state.hyper.learning_rate
+    progress = state.iteration.astype(jnp.float32) / config.num_iterations
+    return state.hyper.learning_rate * jnp.maximum(1.0 - progress, 0.0)
+
+
+def _sgd_step(params: Params, opt_state: optax.OptState, minibatch: losses.Minibatch,
+              state: TrainState, learning_rate: jax.Array, *, networks: Networks,
+              config: PPOConfig, axis_name: str | None):
+    loss_fn = functools.partial(losses.ppo_loss, networks=networks, config=config)
+    grads, metrics = jax.grad(loss_fn, has_aux=True)(params, minibatch, state.hyper,
+                                                     state.kl_beta)
+    if axis_name is not None:
+        grads = jax.lax.pmean(grads, axis_name)
+        metrics = jax.lax.pmean(metrics, axis_name)
+    grad_norm = optax.global_norm(grads)
+    max_norm = state.hyper.max_grad_norm
+    clip_scale = jnp.where((max_norm > 0) & (grad_norm > max_norm),
+                           max_norm / jnp.maximum(grad_norm, 1e-12), 1.0)
+    grads = jax.tree.map(lambda g: g * clip_scale, grads)
+    updates, opt_state = _optimizer(config).update(grads, opt_state, params)
+    params = optax.apply_updates(params, jax.tree.map(lambda u: -learning_rate * u, updates))
+    metrics = {**metrics, "grad_norm": grad_norm}
+    return params, opt_state, metrics
+
+
+def _explained_variance(values: jax.Array, returns: jax.Array) -> jax.Array:
+    var_returns = jnp.var(returns)
+    return jnp.where(var_returns > 0, 1.0 - jnp.var(returns - values) / var_returns, jnp.nan)
+
+
+def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
+                  networks: Networks | None = None, axis_name: str | None = None
+                  ) -> tuple[TrainState, dict[str, jax.Array]]:
+    """The SGD phase of one PPO iteration on a batch collected by anyone (not jitted).
+
+    Values, GAE, K epochs of M shuffled minibatches, the adaptive-KL beta update (after the
+    epochs, from the mean KL of the final policy to the old one over the whole batch), and
+    the observation statistics update (after the epochs, so that every minibatch sees the
+    same normalisation the batch was collected with and the first ratio is exactly 1).
+
+    Args:
+      state: the train state; its `env_state` is not touched.
+      batch: a `Transition` batch `[T, B, ...]` with raw observations and the rewards to
+        learn from (already scaled, if scaling is wanted).
+      config: the static config (objective, switches, minibatch count).
+      networks: the modules; default built from `config` and the batch's action size.
+      axis_name: the mapped device axis to average gradients over (sharded runs).
+
+    Returns:
+      The new state (params, optimizer, beta, observation statistics, key, iteration + 1)
+      and scalar metrics.
+    """
+    if networks is None:
+        networks = make_networks(config, batch.raw_actions.shape[-1])
+    num_steps, num_envs = batch.rewards.shape
+    batch_size = num_steps * num_envs
+    if batch_size % config.num_minibatches:
+        raise ValueError(f"num_minibatches: the batch of {num_steps}*{num_envs} = {batch_size} "
+                         f"transitions does not divide into {config.num_minibatches} minibatches")
+    hyper = state.hyper
+
+    def normalize(obs):
+        if not config.normalize_observations:
+            return obs
+        return normalization.normalize(state.obs_stats, obs, config.obs_clip)
+
+    obs = normalize(batch.obs)
+    values = networks.value.apply(state.params.value, obs)
+    bootstrap_values = networks.value.apply(state.params.value, normalize(batch.next_obs))
+    old_means, old_log_stds = networks.policy.apply(state.params.policy, obs)
+    old_log_stds = jnp.broadcast_to(old_log_stds, old_means.shape)
+    advantages, returns = compute_gae(batch.rewards, values, bootstrap_values,
+                                      batch.terminations, batch.truncations,
+                                      gamma=hyper.gamma, lam=hyper.gae_lambda)
+    samples = losses.Minibatch(obs, batch.raw_actions, batch.log_probs, old_means,
+                               old_log_stds, values, advantages, returns)
+    samples = jax.tree.map(lambda x: x.reshape((batch_size,) + x.shape[2:]), samples)
+    learning_rate = _learning_rate(state, config)
+    key, epochs_key = jax.random.split(state.key)
+    sgd_step = functools.partial(_sgd_step, state=state, learning_rate=learning_rate,
+                                 networks=networks, config=config, axis_name=axis_name)
+
+    def minibatch_step(carry, minibatch):
+        params, opt_state = carry
+        params, opt_state, metrics = sgd_step(params, opt_state, minibatch)
+        return (params, opt_state), metrics
+
+    def epoch(carry, epoch_key):
+        order = jax.random.permutation(epoch_key, batch_size)
+        minibatches = jax.tree.map(
+            lambda x: x[order].reshape((config.num_minibatches, -1) + x.shape[1:]), samples)
+        return jax.lax.scan(minibatch_step, carry, minibatches)
+
+    (params, opt_state), sgd_metrics = jax.lax.scan(
+        epoch, (state.params, state.opt_state), jax.random.split(epochs_key, config.num_epochs))
+    metrics = jax.tree.map(jnp.mean, sgd_metrics)
+    metrics["first_ratio"] = sgd_metrics["ratio_mean"][0, 0]
+
+    # d = E[KL(pi_old || pi_new)] over the whole batch, after the policy update.
+    new_means, new_log_stds = networks.policy.apply(params.policy, samples.obs)
+    new_log_stds = jnp.broadcast_to(new_log_stds, new_means.shape)
+    kl_final = jnp.mean(distributions.kl(samples.old_means, samples.old_log_stds, new_means,
+                                         new_log_stds))
+    if axis_name is not None:
+        kl_final = jax.lax.pmean(kl_final, axis_name)
+    kl_beta = state.kl_beta
+    if config.adaptive_kl:
+        kl_beta = losses.adapt_kl_beta(kl_beta, kl_final, hyper.kl_target)
+
+    obs_stats = state.obs_stats
+    if config.normalize_observations:
+        obs_stats = _update_stats(obs_stats, batch.obs, axis_name)
+
+    metrics.update(kl_final=kl_final, kl_beta=kl_beta, learning_rate=learning_rate,
+                   explained_variance=_explained_variance(samples.values, samples.returns),
+                   value_mean=jnp.mean(samples.values), advantage_mean=jnp.mean(advantages))
+    new_state = state.replace(params=params, opt_state=opt_state, kl_beta=kl_beta,
+                              obs_stats=obs_stats, key=key, iteration=state.iteration + 1)
+    return new_state, metrics
+
+
+def _update_stats(stats: normalization.RunningStats, values: jax.Array,
+                  axis_name: str | None, mask: jax.Array | None = None
+                  ) -> normalization.RunningStats:
+    """Merges `values` into `stats`; across devices, every device merges everyone's values."""
+    if axis_name is None:
+        return normalization.update(stats, values, mask)
+    gathered = jax.lax.all_gather(values, axis_name, tiled=True)
+    gathered_mask = None if mask is None else jax.lax.all_gather(mask, axis_name, tiled=True)
+    return normalization.update(stats, gathered, gathered_mask)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def ppo_update(state: TrainState, batch: Transition, config: PPOConfig
+               ) -> tuple[TrainState, dict[str, jax.Array]]:
+    """Jitted `ppo_update_fn`: the pure SGD phase of PPO on a `Transition` batch."""
+    return ppo_update_fn(state, batch, config)
+
+
+def _scale_rewards(state: TrainState, batch: Transition, config: PPOConfig,
+                   axis_name: str | None) -> tuple[jax.Array, TrainState]:
+    """Reward scaling by the running std of the discounted return (clipped), then the constant."""
+    rewards = batch.rewards * state.hyper.reward_scaling
+    if not config.normalize_rewards:
+        return rewards, state
+    dones = jnp.maximum(batch.terminations, batch.truncations)
+
+    def accumulate(running, inputs):
+        reward, done = inputs
+        running = running * state.hyper.gamma + reward
+        return running * (1.0 - done), running
+
+    discounted, returns = jax.lax.scan(accumulate, state.discounted_return, (rewards, dones))
+    return_stats = _update_stats(state.return_stats, returns, axis_name)
+    scaled = jnp.clip(normalization.scale(return_stats, rewards), -config.reward_clip,
+                      config.reward_clip)
+    return scaled, state.replace(return_stats=return_stats, discounted_return=discounted)
+
+
+def update_step_fn(state: TrainState, config: PPOConfig, *, env: Env | None = None,
+                   networks: Networks | None = None, axis_name: str | None = None
+                   ) -> tuple[TrainState, dict[str, jax.Array]]:
+    """One PPO iteration (not jitted): rollout, reward scaling, `ppo_update_fn`."""
+    env = _env(config) if env is None else env
+    networks = make_networks(config, env.action_size) if networks is None else networks
+    low, high = environments.action_range(env)
+    key, rollout_key = jax.random.split(state.key)
+
+    def act(obs, step_key):
+        return policy_action(networks.policy, state.params.policy, state.obs_stats, obs,
+                             step_key, normalize=config.normalize_observations,
+                             obs_clip=config.obs_clip, squash=config.squash,
+                             action_low=low, action_high=high)
+
+    env_state, batch, sums = rollout(env, state.env_state, act, rollout_key,
+                                     config.unroll_length)
+    state = state.replace(env_state=env_state, key=key)
+    rewards, state = _scale_rewards(state, batch, config, axis_name)
+    state, metrics = ppo_update_fn(state, batch._replace(rewards=rewards), config,
+                                   networks=networks, axis_name=axis_name)
+    if axis_name is not None:
+        sums = jax.lax.psum(sums, axis_name)
+    metrics.update(_episode_metrics(sums), reward_mean=jnp.mean(batch.rewards))
+    return state, metrics
+
+
+def _episode_metrics(sums: EpisodeSums) -> dict[str, jax.Array]:
+    count = sums.count
+    safe = jnp.maximum(count, 1.0)
+    return {
+        "episodes": count,
+        "episode_return_sum": sums.return_sum,
+        "episode_length_sum": sums.length_sum,
+        "episode_return": jnp.where(count > 0, sums.return_sum / safe, jnp.nan),
+        "episode_length": jnp.where(count > 0, sums.length_sum / safe, jnp.nan),
+        "nan_episodes": sums.nan_count,
+    }
+
+
+def make_update_step(config: PPOConfig, *, donate: bool = False
+                     ) -> Any:
+    """The compiled PPO iteration: `state -> (state, metrics)`, scalar metrics.
+
+    The env and networks are built once here; the returned function is jitted and, for a
+    given config, compiles on its first call only. With `donate=True` the input state's
+    buffers are reused for the output (faster on accelerators; the old state is invalid).
+    """
+    env = _env(config)
+    networks = make_networks(config, env.action_size)
+    step = functools.partial(update_step_fn, config=config, env=env, networks=networks)
+    return jax.jit(step, donate_argnums=(0,) if donate else ())
+
+
+def make_train(config: PPOConfig) -> Any:
+    """The whole run as one function: `(key, hyper=None) -> (state, metrics)`.
+
+    `metrics` are stacked over the `config.num_iterations` iterations. The function is pure
+    and can be jitted and vmapped over keys and over `Hyperparams` (traced coefficients):
+
+        train = jax.jit(jax.vmap(make_train(config)))
+        states, metrics = train(jax.random.split(key, 3))
+    """
+    env = _env(config)
+    networks = make_networks(config, env.action_size)
+    step = functools.partial(update_step_fn, config=config, env=env, networks=networks)
+
+    def train(key: jax.Array, hyper: Hyperparams | None = None):
+        state = init(config, key, hyper)
+        return jax.lax.scan(lambda s, _: step(s), state, None, length=config.num_iterations)
+
+    return train
