@@ -15,7 +15,16 @@ from .pendulum import Pendulum
 from .point_reach import PointReach
 from .probes import ProbeBandit, ProbeTarget, ProbeValue
 
-ENVS: dict[str, Callable[..., Env]] = {
+
+def _swimmer(**kwargs) -> Env:
+    # Imported on demand: the MJX model costs a second to load and is not needed by the rest.
+    from .swimmer import Swimmer
+
+    return Swimmer(**kwargs)
+
+
+# Pure-JAX tasks: no physics engine, no backend; cheap on a CPU.
+PURE_JAX_ENVS: dict[str, Callable[..., Env]] = {
     "pendulum": Pendulum,
     "cartpole": CartPole,
     "point_reach": PointReach,
@@ -23,6 +32,8 @@ ENVS: dict[str, Callable[..., Env]] = {
     "probe_target": ProbeTarget,
     "probe_value": ProbeValue,
 }
+# Every env of ours; the MJX ones take a `backend` argument.
+ENVS: dict[str, Callable[..., Env]] = {**PURE_JAX_ENVS, "swimmer": _swimmer}
 
 
 def make(name: str, **kwargs) -> Env:
@@ -45,6 +56,7 @@ def make(name: str, **kwargs) -> Env:
 
 __all__ = [
     "ENVS",
+    "PURE_JAX_ENVS",
     "CartPole",
     "Pendulum",
     "PointReach",

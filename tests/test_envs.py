@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from brax.envs.base import Env, State
-from ppo_jax.envs import ENVS, make
+from ppo_jax.envs import PURE_JAX_ENVS as ENVS
+from ppo_jax.envs import make
 
 ENV_NAMES = sorted(ENVS)
 BATCH = 8

@@ -4,6 +4,14 @@ The public API (see DESIGN.md): advantage estimation, the surrogate losses, the 
 the compiled training functions.
 """
 
+import contextlib as _contextlib
+import io as _io
+
+# mujoco.mjx prints "Failed to import warp" to stdout when its optional Warp backend is
+# absent; import it once here with stdout captured so the CLI's output stays clean.
+with _contextlib.redirect_stdout(_io.StringIO()):
+    import mujoco.mjx  # noqa: F401
+
 from ppo_jax.config import PRESETS, Hyperparams, PPOConfig, make_config
 from ppo_jax.gae import gae, rewards_to_go
 from ppo_jax.losses import adapt_kl_beta, policy_loss, value_loss

@@ -56,7 +56,6 @@ class PPOConfig:
                                         "the env's own (1000 for Brax envs)")
     reset: str = _field("random", "auto-reset: 'random' draws a fresh start state each "
                         "episode, 'cached' restarts every env slot from its first state")
-    action_repeat: int = _field(1, "repeat each action this many env steps")
     nan_termination: bool = _field(True, "end an episode whose physics turns non-finite as "
                                    "terminated (counted in the metrics) instead of poisoning "
                                    "the batch")
@@ -126,7 +125,7 @@ class PPOConfig:
     @property
     def num_iterations(self) -> int:
         """Iterations in the run: total_steps rounded up to whole batches."""
-        return max(1, math.ceil(self.total_steps / (self.batch_size * self.action_repeat)))
+        return max(1, math.ceil(self.total_steps / self.batch_size))
 
     @property
     def adaptive_kl(self) -> bool:
@@ -175,7 +174,7 @@ def validate(config: PPOConfig) -> None:
            f"got {c.backend!r}; choose one of: {', '.join(BACKENDS)}")
     _check(isinstance(c.env, str) and bool(c.env), "env", "must be a non-empty name")
     for name in ("num_envs", "unroll_length", "num_minibatches", "num_epochs", "total_steps",
-                 "action_repeat", "log_every", "eval_episodes", "keep_checkpoints"):
+                 "log_every", "eval_episodes", "keep_checkpoints"):
         value = getattr(c, name)
         _check(isinstance(value, int) and not isinstance(value, bool) and value > 0, name,
                f"must be a positive integer, got {value!r}")

@@ -81,6 +81,9 @@ def make_base_env(name: str, backend: str | None = None) -> Env:
         raise ValueError(f"env: unknown environment {name!r}; choose one of: "
                          f"{', '.join(sorted(own_envs.ENVS))}, or brax/<name> for Brax's "
                          "(e.g. brax/ant)")
+    if backend and base in own_envs.PURE_JAX_ENVS:
+        raise ValueError(f"backend: {base!r} is a pure-JAX env and has no physics backend; "
+                         f"leave backend unset (got {backend!r})")
     return own_envs.make(base, **({"backend": backend} if backend else {}))
 
 

@@ -1,0 +1,118 @@
+"""Where metrics go: `metrics.jsonl`, optional TensorBoard events, and the console.
+
+Metrics reach the host only at log points (the runner decides when); this module only
+formats and writes them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+from typing import Any, TextIO
+
+
+def _clean(value: Any) -> Any:
+    """JSON-safe: NaN and Inf become null; numpy scalars become Python numbers."""
+    if hasattr(value, "item"):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+class MetricsLog:
+    """Appends one JSON object per logged iteration to `path`."""
+
+    def __init__(self, path: str | os.PathLike, offset: int | None = None):
+        self.path = os.fspath(path)
+        if offset is not None and os.path.exists(self.path):
+            # Resuming: drop lines written after the checkpoint, so none is duplicated.
+            with open(self.path, "r+b") as f:
+                f.truncate(offset)
+        self._file = open(self.path, "a", encoding="utf-8")
+
+    def write(self, row: dict[str, Any]) -> None:
+        self._file.write(json.dumps({k: _clean(v) for k, v in row.items()}) + "\n")
+        self._file.flush()
+
+    def offset(self) -> int:
+        self._file.flush()
+        return self._file.tell()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class TensorBoardLog:
+    """Scalars to TensorBoard event files through tensorboardX, when it is installed."""
+
+    def __init__(self, directory: str | os.PathLike):
+        from tensorboardX import SummaryWriter  # optional dependency
+
+        self._writer = SummaryWriter(os.fspath(directory))
+
+    def write(self, row: dict[str, Any]) -> None:
+        step = int(row["step"])
+        for key, value in row.items():
+            value = _clean(value)
+            if key != "step" and isinstance(value, (int, float)) and not isinstance(value, bool):
+                self._writer.add_scalar(key, value, step)
+
+    def close(self) -> None:
+        self._writer.close()
+
+
+def tensorboard_available() -> bool:
+    try:
+        import tensorboardX  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class Console:
+    """A progress bar on a terminal; plain periodic lines otherwise."""
+
+    def __init__(self, total_steps: int, stream: TextIO | None = None, quiet: bool = False):
+        self.total_steps = total_steps
+        self.stream = stream or sys.stdout
+        self.tty = self.stream.isatty()
+        self.quiet = quiet
+        self._bar_open = False
+
+    def update(self, row: dict[str, Any]) -> None:
+        if self.quiet:
+            return
+        step, sps, wall = row["step"], row.get("sps") or 0.0, row["wall_s"]
+        ret = row.get("episode_return")
+        ret_text = "-" if ret is None or not math.isfinite(ret) else f"{ret:.1f}"
+        eta = (self.total_steps - step) / sps if sps else float("nan")
+        text = (f"step {step:>10,}/{self.total_steps:,}  return {ret_text:>8}  "
+                f"sps {sps:>9,.0f}  wall {wall:6.1f}s  eta {_duration(eta)}")
+        if row.get("eval_return") is not None:
+            text += f"  eval {row['eval_return']:.1f}"
+        if self.tty:
+            done = min(1.0, step / max(self.total_steps, 1))
+            bar = "#" * int(done * 24)
+            self.stream.write(f"\r[{bar:<24}] {text}")
+            self._bar_open = True
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def message(self, text: str) -> None:
+        if self._bar_open:
+            self.stream.write("\n")
+            self._bar_open = False
+        self.stream.write(text + "\n")
+        self.stream.flush()
+
+
+def _duration(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "--:--"
+    minutes, secs = divmod(int(seconds), 60)
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours}:{minutes:02d}:{secs:02d}" if hours else f"{minutes:02d}:{secs:02d}"
