@@ -23,7 +23,6 @@ from contextlib import contextmanager
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from ppo_jax import checkpoint as checkpoint_lib
@@ -126,13 +125,6 @@ def _stop_requests() -> Iterator[list[str]]:
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old)
-
-
-def _finite_flags(state: TrainState, metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
-    leaves = jax.tree.leaves(state.params)
-    params_ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
-    return {"total_loss": jnp.isfinite(metrics["total_loss"]),
-            "grad_norm": jnp.isfinite(metrics["grad_norm"]), "params": params_ok}
 
 
 class _Window:
@@ -243,13 +235,8 @@ def train_and_log(config: PPOConfig | None = None, out_dir: str | os.PathLike = 
             "pending_sums": window.sums, "wall_s": wall(), "config": config.to_dict()})
 
     update_step = make_update_step(config)
-
-    def step_with_checks(s):
-        s, m = update_step(s)
-        return s, {**m, **{f"finite_{k}": v for k, v in _finite_flags(s, m).items()}}
-
     compile_start = time.time()
-    compiled = jax.jit(step_with_checks).lower(state).compile()
+    compiled = update_step.lower(state).compile()
     compile_s = time.time() - compile_start
     evaluator = make_evaluator(config) if config.eval_every else None
     eval_key = jax.random.PRNGKey(config.seed + 1)

@@ -19,8 +19,9 @@ import jax
 import jax.numpy as jnp
 import optax
 from brax.envs.base import Env, State
+from jax.sharding import Mesh
 
-from ppo_jax import distributions, environments, losses, normalization
+from ppo_jax import distributions, environments, losses, normalization, sharding
 from ppo_jax.config import Hyperparams, PPOConfig
 from ppo_jax.gae import gae as compute_gae
 from ppo_jax.networks import Networks, Params, make_networks
@@ -57,8 +58,9 @@ def _env(config: PPOConfig) -> Env:
     return environments.make_env_from_config(config)
 
 
-def init(config: PPOConfig, key: jax.Array, hyper: Hyperparams | None = None) -> TrainState:
-    """A fresh train state: networks, optimizer, statistics and `num_envs` reset envs.
+def _init_state(config: PPOConfig, key: jax.Array, hyper: Hyperparams | None = None
+                ) -> TrainState:
+    """A fresh train state (pure; traceable under jit and vmap).
 
     Args:
       config: the run's config.
@@ -86,6 +88,30 @@ def init(config: PPOConfig, key: jax.Array, hyper: Hyperparams | None = None) ->
     )
 
 
+def init(config: PPOConfig, key: jax.Array, hyper: Hyperparams | None = None) -> TrainState:
+    """A fresh train state: networks, optimizer, statistics and `num_envs` reset envs.
+
+    When the config spreads the run over several devices (`config.devices`, default all
+    local devices), the state comes back laid out for them (see `sharding.py`).
+
+    Args:
+      config: the run's config.
+      key: PRNG key.
+      hyper: traced coefficients; default `config.hyperparams()`.
+    """
+    mesh = sharding.resolve_mesh(config)
+    if mesh is None:
+        return _init_state(config, key, hyper)
+    shardings = _state_shardings(config, mesh)
+    return jax.jit(functools.partial(_init_state, config), out_shardings=shardings)(key, hyper)
+
+
+def _state_shardings(config: PPOConfig, mesh: Mesh) -> Any:
+    sharding.check_divisible(config.num_envs, mesh)
+    shapes = jax.eval_shape(functools.partial(_init_state, config), jax.random.PRNGKey(0))
+    return sharding.state_shardings(shapes, mesh)
+
+
 def _learning_rate(state: TrainState, config: PPOConfig) -> jax.Array:
     if not config.anneal_lr:
         return state.hyper.learning_rate
@@ -95,13 +121,10 @@ def _learning_rate(state: TrainState, config: PPOConfig) -> jax.Array:
 
 def _sgd_step(params: Params, opt_state: optax.OptState, minibatch: losses.Minibatch,
               state: TrainState, learning_rate: jax.Array, *, networks: Networks,
-              config: PPOConfig, axis_name: str | None):
+              config: PPOConfig):
     loss_fn = functools.partial(losses.ppo_loss, networks=networks, config=config)
     grads, metrics = jax.grad(loss_fn, has_aux=True)(params, minibatch, state.hyper,
                                                      state.kl_beta)
-    if axis_name is not None:
-        grads = jax.lax.pmean(grads, axis_name)
-        metrics = jax.lax.pmean(metrics, axis_name)
     grad_norm = optax.global_norm(grads)
     max_norm = state.hyper.max_grad_norm
     clip_scale = jnp.where((max_norm > 0) & (grad_norm > max_norm),
@@ -119,7 +142,7 @@ def _explained_variance(values: jax.Array, returns: jax.Array) -> jax.Array:
 
 
 def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
-                  networks: Networks | None = None, axis_name: str | None = None
+                  networks: Networks | None = None, mesh: Mesh | None = None
                   ) -> tuple[TrainState, dict[str, jax.Array]]:
     """The SGD phase of one PPO iteration on a batch collected by anyone (not jitted).
 
@@ -134,7 +157,8 @@ def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
         learn from (already scaled, if scaling is wanted).
       config: the static config (objective, switches, minibatch count).
       networks: the modules; default built from `config` and the batch's action size.
-      axis_name: the mapped device axis to average gradients over (sharded runs).
+      mesh: the device mesh of a sharded run: keeps samples and minibatches split over
+        its devices (see `sharding.py`); None on one device.
 
     Returns:
       The new state (params, optimizer, beta, observation statistics, key, iteration + 1)
@@ -165,10 +189,11 @@ def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
     samples = losses.Minibatch(obs, batch.raw_actions, batch.log_probs, old_means,
                                old_log_stds, values, advantages, returns)
     samples = jax.tree.map(lambda x: x.reshape((batch_size,) + x.shape[2:]), samples)
+    samples = sharding.constrain_batch(samples, mesh)
     learning_rate = _learning_rate(state, config)
     key, epochs_key = jax.random.split(state.key)
     sgd_step = functools.partial(_sgd_step, state=state, learning_rate=learning_rate,
-                                 networks=networks, config=config, axis_name=axis_name)
+                                 networks=networks, config=config)
 
     def minibatch_step(carry, minibatch):
         params, opt_state = carry
@@ -179,6 +204,7 @@ def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
         order = jax.random.permutation(epoch_key, batch_size)
         minibatches = jax.tree.map(
             lambda x: x[order].reshape((config.num_minibatches, -1) + x.shape[1:]), samples)
+        minibatches = sharding.constrain_batch(minibatches, mesh, axis=1)
         return jax.lax.scan(minibatch_step, carry, minibatches)
 
     (params, opt_state), sgd_metrics = jax.lax.scan(
@@ -191,15 +217,13 @@ def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
     new_log_stds = jnp.broadcast_to(new_log_stds, new_means.shape)
     kl_final = jnp.mean(distributions.kl(samples.old_means, samples.old_log_stds, new_means,
                                          new_log_stds))
-    if axis_name is not None:
-        kl_final = jax.lax.pmean(kl_final, axis_name)
     kl_beta = state.kl_beta
     if config.adaptive_kl:
         kl_beta = losses.adapt_kl_beta(kl_beta, kl_final, hyper.kl_target)
 
     obs_stats = state.obs_stats
     if config.normalize_observations:
-        obs_stats = _update_stats(obs_stats, batch.obs, axis_name)
+        obs_stats = normalization.update(obs_stats, batch.obs)
 
     metrics.update(kl_final=kl_final, kl_beta=kl_beta, learning_rate=learning_rate,
                    explained_variance=_explained_variance(samples.values, samples.returns),
@@ -207,17 +231,6 @@ def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
     new_state = state.replace(params=params, opt_state=opt_state, kl_beta=kl_beta,
                               obs_stats=obs_stats, key=key, iteration=state.iteration + 1)
     return new_state, metrics
-
-
-def _update_stats(stats: normalization.RunningStats, values: jax.Array,
-                  axis_name: str | None, mask: jax.Array | None = None
-                  ) -> normalization.RunningStats:
-    """Merges `values` into `stats`; across devices, every device merges everyone's values."""
-    if axis_name is None:
-        return normalization.update(stats, values, mask)
-    gathered = jax.lax.all_gather(values, axis_name, tiled=True)
-    gathered_mask = None if mask is None else jax.lax.all_gather(mask, axis_name, tiled=True)
-    return normalization.update(stats, gathered, gathered_mask)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
@@ -228,7 +241,7 @@ def ppo_update(state: TrainState, batch: Transition, config: PPOConfig
 
 
 def _scale_rewards(state: TrainState, batch: Transition, config: PPOConfig,
-                   axis_name: str | None) -> tuple[jax.Array, TrainState]:
+                   ) -> tuple[jax.Array, TrainState]:
     """Reward scaling by the running std of the discounted return (clipped), then the constant."""
     rewards = batch.rewards * state.hyper.reward_scaling
     if not config.normalize_rewards:
@@ -241,14 +254,14 @@ def _scale_rewards(state: TrainState, batch: Transition, config: PPOConfig,
         return running * (1.0 - done), running
 
     discounted, returns = jax.lax.scan(accumulate, state.discounted_return, (rewards, dones))
-    return_stats = _update_stats(state.return_stats, returns, axis_name)
+    return_stats = normalization.update(state.return_stats, returns)
     scaled = jnp.clip(normalization.scale(return_stats, rewards), -config.reward_clip,
                       config.reward_clip)
     return scaled, state.replace(return_stats=return_stats, discounted_return=discounted)
 
 
 def update_step_fn(state: TrainState, config: PPOConfig, *, env: Env | None = None,
-                   networks: Networks | None = None, axis_name: str | None = None
+                   networks: Networks | None = None, mesh: Mesh | None = None
                    ) -> tuple[TrainState, dict[str, jax.Array]]:
     """One PPO iteration (not jitted): rollout, reward scaling, `ppo_update_fn`."""
     env = _env(config) if env is None else env
@@ -265,13 +278,22 @@ def update_step_fn(state: TrainState, config: PPOConfig, *, env: Env | None = No
     env_state, batch, sums = rollout(env, state.env_state, act, rollout_key,
                                      config.unroll_length)
     state = state.replace(env_state=env_state, key=key)
-    rewards, state = _scale_rewards(state, batch, config, axis_name)
+    batch = sharding.constrain_batch(batch, mesh, axis=1)
+    rewards, state = _scale_rewards(state, batch, config)
     state, metrics = ppo_update_fn(state, batch._replace(rewards=rewards), config,
-                                   networks=networks, axis_name=axis_name)
-    if axis_name is not None:
-        sums = jax.lax.psum(sums, axis_name)
-    metrics.update(_episode_metrics(sums), reward_mean=jnp.mean(batch.rewards))
+                                   networks=networks, mesh=mesh)
+    metrics.update(_episode_metrics(sums), reward_mean=jnp.mean(batch.rewards),
+                   **_finite_flags(state, metrics))
     return state, metrics
+
+
+def _finite_flags(state: TrainState, metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
+    """Whether the loss, the gradient norm and every parameter are finite (1) or not (0)."""
+    params_finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x))
+                                       for x in jax.tree.leaves(state.params)]))
+    return {"finite_total_loss": jnp.isfinite(metrics["total_loss"]),
+            "finite_grad_norm": jnp.isfinite(metrics["grad_norm"]),
+            "finite_params": params_finite}
 
 
 def _episode_metrics(sums: EpisodeSums) -> dict[str, jax.Array]:
@@ -287,18 +309,33 @@ def _episode_metrics(sums: EpisodeSums) -> dict[str, jax.Array]:
     }
 
 
-def make_update_step(config: PPOConfig, *, donate: bool = False
+def make_update_step(config: PPOConfig, *, mesh: Mesh | None = None, donate: bool = False
                      ) -> Any:
     """The compiled PPO iteration: `state -> (state, metrics)`, scalar metrics.
 
     The env and networks are built once here; the returned function is jitted and, for a
-    given config, compiles on its first call only. With `donate=True` the input state's
-    buffers are reused for the output (faster on accelerators; the old state is invalid).
+    given config, compiles on its first call only.
+
+    Args:
+      config: the run's config.
+      mesh: devices to spread the run over; default from `config.devices` (all local
+        devices), None-equivalent on a single device. The state must come from `init`
+        with the same config (it is laid out for the mesh).
+      donate: reuse the input state's buffers for the output (faster on accelerators;
+        the old state is invalid afterwards).
     """
     env = _env(config)
     networks = make_networks(config, env.action_size)
-    step = functools.partial(update_step_fn, config=config, env=env, networks=networks)
-    return jax.jit(step, donate_argnums=(0,) if donate else ())
+    mesh = sharding.resolve_mesh(config) if mesh is None else mesh
+    step = functools.partial(update_step_fn, config=config, env=env, networks=networks,
+                             mesh=mesh)
+    donate_argnums = (0,) if donate else ()
+    if mesh is None:
+        return jax.jit(step, donate_argnums=donate_argnums)
+    shardings = _state_shardings(config, mesh)
+    return jax.jit(step, in_shardings=(shardings,),
+                   out_shardings=(shardings, sharding.replicated(mesh)),
+                   donate_argnums=donate_argnums)
 
 
 def make_train(config: PPOConfig) -> Any:
@@ -315,7 +352,7 @@ def make_train(config: PPOConfig) -> Any:
     step = functools.partial(update_step_fn, config=config, env=env, networks=networks)
 
     def train(key: jax.Array, hyper: Hyperparams | None = None):
-        state = init(config, key, hyper)
+        state = _init_state(config, key, hyper)
         return jax.lax.scan(lambda s, _: step(s), state, None, length=config.num_iterations)
 
     return train

@@ -1,0 +1,106 @@
+"""Spreading a run over devices with JAX's own sharding (sharded `jit`, no `pmap`).
+
+The environments (and everything shaped by them) are split along a 1-D mesh axis named
+`"devices"`; parameters, optimizer state and statistics are replicated. The update step is
+the single-device program with sharding annotations: XLA partitions the rollout so each
+device steps its own environments, and keeps every minibatch split over the devices, so the
+gradient of a minibatch is computed where its samples live and all-reduced. Random numbers
+are drawn with partitionable threefry, so the learning math (the sampled actions, the shuffle
+order, the minibatches) is the same on any number of devices with the same total batch, up to
+float reduction order.
+
+Several hosts: call `maybe_initialize_distributed()` first (it runs
+`jax.distributed.initialize()` when the usual coordinator variables are set); the mesh then
+spans every process's devices, and only process 0 writes logs and checkpoints.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import jax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+AXIS = "devices"
+# Fields of TrainState whose leading axis is the environment batch.
+BATCHED_FIELDS = ("env_state", "discounted_return")
+_COORDINATOR_VARIABLES = ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS")
+
+
+def maybe_initialize_distributed() -> bool:
+    """`jax.distributed.initialize()` when a coordinator is configured; True if it ran.
+
+    Reads JAX_COORDINATOR_ADDRESS (or COORDINATOR_ADDRESS), JAX_NUM_PROCESSES and
+    JAX_PROCESS_ID; on managed clusters (SLURM, ...) JAX detects these itself when
+    initialize() is called with no arguments.
+    """
+    address = next((os.environ[v] for v in _COORDINATOR_VARIABLES if v in os.environ), None)
+    if address is None:
+        return False
+    kwargs: dict[str, Any] = {"coordinator_address": address}
+    if "JAX_NUM_PROCESSES" in os.environ:
+        kwargs["num_processes"] = int(os.environ["JAX_NUM_PROCESSES"])
+    if "JAX_PROCESS_ID" in os.environ:
+        kwargs["process_id"] = int(os.environ["JAX_PROCESS_ID"])
+    jax.distributed.initialize(**kwargs)
+    return True
+
+
+def make_mesh(devices: int | None = None) -> Mesh:
+    """A 1-D mesh over the first `devices` devices (default: all of them, every host)."""
+    available = jax.devices()
+    count = len(available) if devices is None else devices
+    if count > len(available):
+        raise ValueError(f"devices: asked for {count} devices but only {len(available)} "
+                         f"are available ({available[0].platform})")
+    return Mesh(available[:count], (AXIS,))
+
+
+def resolve_mesh(config: Any) -> Mesh | None:
+    """The mesh a config asks for (`config.devices`, default all), or None for one device."""
+    count = config.devices or jax.device_count()
+    return None if count == 1 else make_mesh(count)
+
+
+def check_divisible(num_envs: int, mesh: Mesh) -> None:
+    if num_envs % mesh.size:
+        raise ValueError(f"num_envs: {num_envs} environments do not split evenly over "
+                         f"{mesh.size} devices")
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, PartitionSpec())
+
+
+def batch_sharding(mesh: Mesh, axis: int = 0) -> NamedSharding:
+    """Splits array axis `axis` over the devices."""
+    return NamedSharding(mesh, PartitionSpec(*([None] * axis), AXIS))
+
+
+def state_shardings(state: Any, mesh: Mesh) -> Any:
+    """Shardings for a TrainState (or its abstract shape): batched fields split, rest copied."""
+    def for_field(name: str, value: Any) -> Any:
+        sharding = batch_sharding(mesh) if name in BATCHED_FIELDS else replicated(mesh)
+        return jax.tree.map(lambda _: sharding, value)
+
+    return state.replace(**{name: for_field(name, getattr(state, name))
+                            for name in state.__dataclass_fields__})
+
+
+def constrain_batch(tree: Any, mesh: Mesh | None, axis: int = 0) -> Any:
+    """Asks XLA to keep `axis` of every leaf split over the devices (no-op without a mesh)."""
+    if mesh is None:
+        return tree
+    return jax.lax.with_sharding_constraint(tree, batch_sharding(mesh, axis))
+
+
+def shard_sweep(mesh: Mesh, *trees: Any) -> tuple[Any, ...]:
+    """Places sweep inputs (keys, Hyperparams) with their leading sweep axis split."""
+    sharding = batch_sharding(mesh)
+    for tree in trees:
+        for leaf in jax.tree.leaves(tree):
+            if leaf.shape[0] % mesh.size:
+                raise ValueError(f"devices: a sweep of {leaf.shape[0]} runs does not split "
+                                 f"evenly over {mesh.size} devices")
+    return tuple(jax.device_put(tree, sharding) for tree in trees)
