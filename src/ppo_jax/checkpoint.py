@@ -27,12 +27,14 @@ Leaves and what comes back (always bitwise what was saved):
   numpy bool / int64 / float64).
 
 Atomicity: orbax's ``CheckpointManager`` writes each step into
-``DIR/<step>.orbax-checkpoint-tmp-<n>/`` and, once every item is written and
+``DIR/<step>.orbax-checkpoint-tmp/`` and, once every item is written and
 committed, renames it to ``DIR/<step>/`` (``AtomicRenameTemporaryPath``, the
 default on local file systems). Only folders named exactly ``<step>`` count as
 checkpoints, so a process killed mid-save leaves the previous checkpoint as
 the latest; the leftover temporary folder is deleted when a ``Checkpointer``
-next opens the directory (``cleanup_tmp_directories``). Old checkpoints are
+next opens the directory (here, synchronously: orbax's own
+``cleanup_tmp_directories`` runs in a background thread and races with a
+second ``Checkpointer`` opened on the same folder). Old checkpoints are
 pruned by first renaming them to such a temporary name, so a kill mid-prune
 never leaves a half-deleted ``<step>/`` behind either. Saves are synchronous.
 
@@ -47,9 +49,9 @@ Sharded state: give ``restore`` a target whose leaves are ``jax.Array`` (or
 orbax as a ``ShapeDtypeStruct`` with that sharding, and orbax reads each
 device's shard straight into place (``ArrayRestoreArgs``). Abstract leaves
 without a sharding land on ``jax.devices()[0]``. CRCs are only computed and
-checked for fully addressable arrays; multi-host runs would also need the
-pruning and renaming here to run on the primary process only (already the
-case) behind a barrier (not yet done).
+checked for fully addressable arrays. Multi-host runs are not supported yet:
+the folder clean-up, pruning and renaming here run on process 0 only, but
+without the barrier that other processes would need to wait on.
 """
 
 from __future__ import annotations
@@ -66,6 +68,7 @@ from typing import Any
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+import tensorstore
 
 PyTree = Any
 
@@ -223,10 +226,11 @@ class Checkpointer:
         _silence_orbax()
         self.directory = os.path.abspath(os.fspath(directory))
         self.keep = keep
+        self._remove_unfinished_saves()
         options = ocp.CheckpointManagerOptions(
             max_to_keep=None,  # pruned here, atomically; see _prune
             enable_async_checkpointing=False,
-            cleanup_tmp_directories=True,
+            cleanup_tmp_directories=False,  # done in _remove_unfinished_saves
             create=False,
         )
         self._manager = ocp.CheckpointManager(
@@ -283,6 +287,8 @@ class Checkpointer:
         described, _ = _describe(state)
         stored, manifest_leaves = {}, []
         for index, (name, kind, leaf) in enumerate(described):
+            if isinstance(leaf, jax.ShapeDtypeStruct):
+                raise TypeError(f"cannot save {name}: a ShapeDtypeStruct holds no values")
             value = _stored_value(kind, leaf)
             stored[f"leaf_{index:05d}"] = value
             manifest_leaves.append(
@@ -407,6 +413,7 @@ class Checkpointer:
             for name, kind, leaf in described
         }
         try:
+            _read_every_value(os.path.join(self.directory, str(step), _STATE))
             stored = self._manager.restore(
                 step, args=ocp.args.Composite(**{_STATE: ocp.args.StandardRestore(abstract)})
             )[_STATE]
@@ -426,12 +433,19 @@ class Checkpointer:
             leaves.append(_from_stored(kind, leaf, value))
         return jax.tree_util.tree_unflatten(treedef, leaves), metadata
 
+    def _remove_unfinished_saves(self) -> None:
+        if jax.process_index() != 0 or not os.path.isdir(self.directory):
+            return
+        for entry in os.scandir(self.directory):
+            if _ORBAX_TMP_SUFFIX in entry.name and entry.is_dir(follow_symlinks=False):
+                shutil.rmtree(entry.path, ignore_errors=True)
+
     def _prune(self) -> None:
         if jax.process_index() != 0:
             return
         for step in self.all_steps()[: -self.keep]:
-            # Renaming first makes the deletion atomic: a kill part way leaves
-            # a temporary folder that orbax ignores and cleans up on next open.
+            # Renaming first makes the deletion atomic: a kill part way leaves a
+            # temporary folder, which is no checkpoint and is removed on next open.
             doomed = os.path.join(self.directory, f"{step}{_ORBAX_TMP_SUFFIX}-deleted")
             shutil.rmtree(doomed, ignore_errors=True)
             os.replace(os.path.join(self.directory, str(step)), doomed)
@@ -450,6 +464,21 @@ class Checkpointer:
         except OSError as error:
             _logger.warning("could not move %s aside: %s", source, error)
         self._manager.reload()
+
+
+def _read_every_value(item_directory: str) -> None:
+    """Reads each value of an item's OCDBT database in turn; raises if one is unreadable.
+
+    orbax reads all arrays at once and, when one read fails, closes its event
+    loop under the others, whose callbacks then print pages of tracebacks.
+    Reading here first turns a missing or truncated file into one clean error.
+    """
+    if not os.path.exists(os.path.join(item_directory, "manifest.ocdbt")):
+        return  # not orbax's default OCDBT layout; leave the checking to orbax
+    spec = {"driver": "ocdbt", "base": f"file://{item_directory}/"}
+    store = tensorstore.KvStore.open(spec).result()
+    for key in store.list().result():
+        store.read(key).result()
 
 
 def _unreadable(where: str, error: BaseException) -> _UnreadableCheckpointError:
