@@ -15,7 +15,7 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-OBJECTIVES = ("pg", "cpi", "clip", "kl")
+OBJECTIVES = ("pg", "cpi", "clip", "kl", "clip_kl")
 RESETS = ("random", "cached")
 ACTIVATIONS = ("tanh", "relu", "elu", "silu", "swish")
 BACKENDS = ("generalized", "mjx", "positional", "spring")
@@ -67,7 +67,10 @@ class PPOConfig:
     total_steps: int = _field(1_000_000, "environment steps of the whole run")
     # Objective.
     objective: str = _field("clip", "surrogate: pg (vanilla policy gradient), cpi (unclipped "
-                            "ratio), clip (clipped ratio), kl (KL penalty)")
+                            "ratio), clip (clipped ratio), kl (KL penalty), clip_kl (clipped "
+                            "ratio minus the KL penalty: the general form, whose traced "
+                            "clip_eps=inf and kl_beta=0 give cpi, clip and kl; its beta "
+                            "adapts wherever the traced kl_target is > 0)")
     clip_eps: float = _field(0.2, "clip range epsilon of the clip objective")
     kl_beta: float = _field(1.0, "KL penalty coefficient beta (the start value when adaptive)")
     kl_target: float | None = _field(None, "adaptive KL: target d_targ; beta halves when "
@@ -129,6 +132,11 @@ class PPOConfig:
 
     @property
     def adaptive_kl(self) -> bool:
+        """Whether beta adapts, decided statically ("kl" with a kl_target).
+
+        For "clip_kl" the decision is traced instead: beta adapts in every run whose
+        `Hyperparams.kl_target` is > 0, so fixed- and adaptive-beta runs share one program.
+        """
         return self.objective == "kl" and self.kl_target is not None
 
     def hyperparams(self) -> Hyperparams:
@@ -232,11 +240,112 @@ PRESETS: dict[str, dict[str, Any]] = {
         entropy_coef=0.0, total_steps=1_000_000, policy_hidden=(64, 64),
         value_hidden=(64, 64), activation="tanh",
     ),
+    # The paper's MuJoCo settings with the horizon of 2048 split across 64 actors of 32 steps
+    # (the batch and the minibatches of 64 as in Table 3), so that many runs vmap on one GPU;
+    # the start of the paper's reproductions (scripts/reproduce_paper.py). The objective is the
+    # general "clip_kl": each run's clip_eps, kl_beta and kl_target are set per lane.
+    "paper_brax": dict(
+        num_envs=64, unroll_length=32, num_minibatches=32, num_epochs=10,
+        learning_rate=3e-4, gamma=0.99, gae_lambda=0.95, objective="clip_kl", clip_eps=0.2,
+        kl_beta=0.0, entropy_coef=0.0, total_steps=1_000_000, episode_length=1000,
+        policy_hidden=(64, 64), value_hidden=(64, 64), activation="tanh",
+    ),
     # Pendulum on a laptop CPU: 16 actors x 128 steps, 4 minibatches of 512.
     "pendulum": dict(
         env="pendulum", num_envs=16, unroll_length=128, num_minibatches=4, num_epochs=10,
         learning_rate=1e-3, gamma=0.95, gae_lambda=0.95, objective="clip", clip_eps=0.2,
         entropy_coef=0.0, total_steps=300_000, anneal_lr=True, log_every=10,
+    ),
+    # Brax tasks, with the PPO settings Brax publishes in its training notebook
+    # (github.com/google/brax, notebooks/training.ipynb, `train_fn` per env) and the
+    # defaults of brax.training.agents.ppo (0.14.2): clip 0.3, GAE lambda 0.95, value
+    # coefficient 0.5, no gradient clipping (max_grad_norm=None there, 0 here), Adam eps
+    # 1e-8, advantages normalised, observations normalised, rewards only multiplied by
+    # reward_scaling; networks of brax.training.agents.ppo.networks: policy (32,)*4, value
+    # (256,)*5, swish, tanh-squashed Gaussian. Brax's std is state-dependent, softplus(x) +
+    # 0.001; init_log_std -0.365 = log(softplus(0) + 0.001) starts ours at the same std.
+    #
+    # Shapes. One Brax update collects batch_size * num_minibatches / num_envs unrolls of
+    # unroll_length steps in every env (GAE within each unroll), then runs
+    # num_updates_per_batch epochs of num_minibatches SGD steps of batch_size unrolls each.
+    # Ours collects one unroll of unroll_length steps per env, so we set unroll_length to
+    # Brax's unroll_length * batch_size * num_minibatches / num_envs: the same transitions
+    # per update, the same minibatch count and size, the same epochs (GAE runs over the
+    # whole unroll instead of Brax's short pieces).
+    # Ant: 4096 envs, batch 2048, 32 minibatches, unroll 5, 4 epochs: 2048*32/4096 = 16
+    # unrolls of 5 -> 80 steps; 327,680 transitions, minibatches of 10,240.
+    "brax_ant": dict(
+        env="brax/ant", episode_length=1000, num_envs=4096, unroll_length=80,
+        num_minibatches=32, num_epochs=4, total_steps=50_000_000, gamma=0.97,
+        gae_lambda=0.95, learning_rate=3e-4, entropy_coef=1e-2, reward_scaling=10.0,
+        objective="clip", clip_eps=0.3, value_coef=0.5, max_grad_norm=0.0, adam_eps=1e-8,
+        anneal_lr=False, normalize_observations=True, normalize_rewards=False,
+        normalize_advantages=True, squash=True, init_log_std=-0.365,
+        policy_hidden=(32, 32, 32, 32), value_hidden=(256, 256, 256, 256, 256),
+        activation="swish",
+    ),
+    # HalfCheetah: 2048 envs, batch 512, 32 minibatches, unroll 20, 8 epochs, gamma 0.95,
+    # entropy 1e-3, reward scaling 1: 512*32/2048 = 8 unrolls of 20 -> 160 steps.
+    "brax_halfcheetah": dict(
+        env="brax/halfcheetah", episode_length=1000, num_envs=2048, unroll_length=160,
+        num_minibatches=32, num_epochs=8, total_steps=50_000_000, gamma=0.95,
+        gae_lambda=0.95, learning_rate=3e-4, entropy_coef=1e-3, reward_scaling=1.0,
+        objective="clip", clip_eps=0.3, value_coef=0.5, max_grad_norm=0.0, adam_eps=1e-8,
+        anneal_lr=False, normalize_observations=True, normalize_rewards=False,
+        normalize_advantages=True, squash=True, init_log_std=-0.365,
+        policy_hidden=(32, 32, 32, 32), value_hidden=(256, 256, 256, 256, 256),
+        activation="swish",
+    ),
+    # Humanoid: 2048 envs, batch 1024, 32 minibatches, unroll 10, 8 epochs, gamma 0.97,
+    # entropy 1e-3, reward scaling 0.1: 1024*32/2048 = 16 unrolls of 10 -> 160 steps.
+    "brax_humanoid": dict(
+        env="brax/humanoid", episode_length=1000, num_envs=2048, unroll_length=160,
+        num_minibatches=32, num_epochs=8, total_steps=50_000_000, gamma=0.97,
+        gae_lambda=0.95, learning_rate=3e-4, entropy_coef=1e-3, reward_scaling=0.1,
+        objective="clip", clip_eps=0.3, value_coef=0.5, max_grad_norm=0.0, adam_eps=1e-8,
+        anneal_lr=False, normalize_observations=True, normalize_rewards=False,
+        normalize_advantages=True, squash=True, init_log_std=-0.365,
+        policy_hidden=(32, 32, 32, 32), value_hidden=(256, 256, 256, 256, 256),
+        activation="swish",
+    ),
+    # The paper's tasks that Brax publishes PPO settings for (for Hopper and Walker2d the
+    # notebook publishes SAC only, for Swimmer nothing). InvertedPendulum: 2048 envs, batch
+    # 1024, 32 minibatches, unroll 5, 4 epochs, gamma 0.97, entropy 1e-2, reward scaling 10,
+    # 2M steps: 1024*32/2048 = 16 unrolls of 5 -> 80 steps.
+    "brax_inverted_pendulum": dict(
+        env="brax/inverted_pendulum", episode_length=1000, num_envs=2048, unroll_length=80,
+        num_minibatches=32, num_epochs=4, total_steps=2_000_000, gamma=0.97,
+        gae_lambda=0.95, learning_rate=3e-4, entropy_coef=1e-2, reward_scaling=10.0,
+        objective="clip", clip_eps=0.3, value_coef=0.5, max_grad_norm=0.0, adam_eps=1e-8,
+        anneal_lr=False, normalize_observations=True, normalize_rewards=False,
+        normalize_advantages=True, squash=True, init_log_std=-0.365,
+        policy_hidden=(32, 32, 32, 32), value_hidden=(256, 256, 256, 256, 256),
+        activation="swish",
+    ),
+    # InvertedDoublePendulum: as InvertedPendulum, 20M steps.
+    "brax_inverted_double_pendulum": dict(
+        env="brax/inverted_double_pendulum", episode_length=1000, num_envs=2048,
+        unroll_length=80, num_minibatches=32, num_epochs=4, total_steps=20_000_000,
+        gamma=0.97, gae_lambda=0.95, learning_rate=3e-4, entropy_coef=1e-2,
+        reward_scaling=10.0, objective="clip", clip_eps=0.3, value_coef=0.5,
+        max_grad_norm=0.0, adam_eps=1e-8, anneal_lr=False, normalize_observations=True,
+        normalize_rewards=False, normalize_advantages=True, squash=True,
+        init_log_std=-0.365, policy_hidden=(32, 32, 32, 32),
+        value_hidden=(256, 256, 256, 256, 256), activation="swish",
+    ),
+    # Reacher: 2048 envs, batch 256, 32 minibatches, unroll 50, 8 epochs, gamma 0.95,
+    # entropy 1e-3, reward scaling 5, 50M steps: 256*32/2048 = 4 unrolls of 50 -> 200
+    # steps. Brax also repeats each action 4 times (action_repeat=4); we have no action
+    # repeat, so here every policy step is one env step.
+    "brax_reacher": dict(
+        env="brax/reacher", episode_length=1000, num_envs=2048, unroll_length=200,
+        num_minibatches=32, num_epochs=8, total_steps=50_000_000, gamma=0.95,
+        gae_lambda=0.95, learning_rate=3e-4, entropy_coef=1e-3, reward_scaling=5.0,
+        objective="clip", clip_eps=0.3, value_coef=0.5, max_grad_norm=0.0, adam_eps=1e-8,
+        anneal_lr=False, normalize_observations=True, normalize_rewards=False,
+        normalize_advantages=True, squash=True, init_log_std=-0.365,
+        policy_hidden=(32, 32, 32, 32), value_hidden=(256, 256, 256, 256, 256),
+        activation="swish",
     ),
 }
 

@@ -25,11 +25,16 @@ def policy_loss(log_prob: jax.Array, old_log_prob: jax.Array, advantages: jax.Ar
       old_log_prob: `[...]` log pi_old(a|s) under the policy that collected the data.
       advantages: `[...]` advantage estimates A.
       objective: "pg" (-mean(log_prob * A)), "cpi" (-mean(r A)), "clip"
-        (-mean(min(r A, clip(r, 1-eps, 1+eps) A))) or "kl" (-mean(r A - beta KL)),
-        where r = exp(log_prob - old_log_prob).
-      clip_eps: epsilon of "clip".
-      kl: `[...]` KL[pi_old(.|s), pi(.|s)] per sample; required by "kl".
-      beta: KL penalty coefficient of "kl".
+        (-mean(min(r A, clip(r, 1-eps, 1+eps) A))), "kl" (-mean(r A - beta KL)) or
+        "clip_kl" (-mean(min(r A, clip(r, 1-eps, 1+eps) A) - beta KL)), where
+        r = exp(log_prob - old_log_prob). "clip_kl" is the general form of the last three:
+        clip_eps = inf gives no clipping and beta = 0 no penalty, so "cpi" is
+        (inf, 0), "clip" is (eps, 0) and "kl" is (inf, beta). With both traced, one
+        compiled program serves every surrogate of the paper's Table 1.
+      clip_eps: epsilon of "clip" and "clip_kl"; may be `inf` (a traced value need not pass
+        `PPOConfig`'s finite check).
+      kl: `[...]` KL[pi_old(.|s), pi(.|s)] per sample; required by "kl" and "clip_kl".
+      beta: KL penalty coefficient of "kl" and "clip_kl".
 
     Returns:
       A scalar loss.
@@ -42,12 +47,16 @@ def policy_loss(log_prob: jax.Array, old_log_prob: jax.Array, advantages: jax.Ar
     ratio = jnp.exp(log_prob - old_log_prob)
     if objective == "cpi":
         return -jnp.mean(ratio * advantages)
-    if objective == "clip":
+    if objective in ("clip", "clip_kl"):
         clipped = jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps)
-        return -jnp.mean(jnp.minimum(ratio * advantages, clipped * advantages))
+        surrogate = jnp.minimum(ratio * advantages, clipped * advantages)
+    else:
+        surrogate = ratio * advantages
+    if objective == "clip":
+        return -jnp.mean(surrogate)
     if kl is None:
-        raise ValueError("objective 'kl' needs the per-sample kl")
-    return -jnp.mean(ratio * advantages - beta * kl)
+        raise ValueError(f"objective {objective!r} needs the per-sample kl")
+    return -jnp.mean(surrogate - beta * kl)
 
 
 def adapt_kl_beta(beta: float | jax.Array, kl_mean: float | jax.Array,

@@ -58,14 +58,16 @@ def _env(config: PPOConfig) -> Env:
     return environments.make_env_from_config(config)
 
 
-def _init_state(config: PPOConfig, key: jax.Array, hyper: Hyperparams | None = None
-                ) -> TrainState:
+def _init_state(config: PPOConfig, key: jax.Array, hyper: Hyperparams | None = None,
+                kl_beta: jax.Array | None = None) -> TrainState:
     """A fresh train state (pure; traceable under jit and vmap).
 
     Args:
       config: the run's config.
       key: PRNG key.
       hyper: traced coefficients; default `config.hyperparams()`.
+      kl_beta: the starting KL coefficient (traced, so sweeps vmap it); default
+        `config.kl_beta`.
     """
     env = _env(config)
     networks = make_networks(config, env.action_size)
@@ -80,7 +82,7 @@ def _init_state(config: PPOConfig, key: jax.Array, hyper: Hyperparams | None = N
         obs_stats=normalization.init((obs_dim,)),
         return_stats=normalization.init(()),
         discounted_return=jnp.zeros((config.num_envs,), jnp.float32),
-        kl_beta=jnp.asarray(config.kl_beta, jnp.float32),
+        kl_beta=jnp.asarray(config.kl_beta if kl_beta is None else kl_beta, jnp.float32),
         hyper=hyper,
         env_state=env_state,
         key=key,
@@ -125,7 +127,7 @@ def _sgd_step(params: Params, opt_state: optax.OptState, minibatch: losses.Minib
     loss_fn = functools.partial(losses.ppo_loss, networks=networks, config=config)
     grads, metrics = jax.grad(loss_fn, has_aux=True)(params, minibatch, state.hyper,
                                                      state.kl_beta)
-    grad_norm = optax.global_norm(grads)
+    grad_norm = optax.tree.norm(grads)
     max_norm = state.hyper.max_grad_norm
     clip_scale = jnp.where((max_norm > 0) & (grad_norm > max_norm),
                            max_norm / jnp.maximum(grad_norm, 1e-12), 1.0)
@@ -220,6 +222,9 @@ def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
     kl_beta = state.kl_beta
     if config.adaptive_kl:
         kl_beta = losses.adapt_kl_beta(kl_beta, kl_final, hyper.kl_target)
+    elif config.objective == "clip_kl":  # traced switch: adapt where kl_target > 0
+        kl_beta = jnp.where(hyper.kl_target > 0,
+                            losses.adapt_kl_beta(kl_beta, kl_final, hyper.kl_target), kl_beta)
 
     obs_stats = state.obs_stats
     if config.normalize_observations:
@@ -339,10 +344,11 @@ def make_update_step(config: PPOConfig, *, mesh: Mesh | None = None, donate: boo
 
 
 def make_train(config: PPOConfig) -> Any:
-    """The whole run as one function: `(key, hyper=None) -> (state, metrics)`.
+    """The whole run as one function: `(key, hyper=None, kl_beta=None) -> (state, metrics)`.
 
     `metrics` are stacked over the `config.num_iterations` iterations. The function is pure
-    and can be jitted and vmapped over keys and over `Hyperparams` (traced coefficients):
+    and can be jitted and vmapped over keys, over `Hyperparams` (traced coefficients) and
+    over the starting `kl_beta` (default `config.kl_beta`):
 
         train = jax.jit(jax.vmap(make_train(config)))
         states, metrics = train(jax.random.split(key, 3))
@@ -351,8 +357,9 @@ def make_train(config: PPOConfig) -> Any:
     networks = make_networks(config, env.action_size)
     step = functools.partial(update_step_fn, config=config, env=env, networks=networks)
 
-    def train(key: jax.Array, hyper: Hyperparams | None = None):
-        state = _init_state(config, key, hyper)
+    def train(key: jax.Array, hyper: Hyperparams | None = None,
+              kl_beta: jax.Array | None = None):
+        state = _init_state(config, key, hyper, kl_beta)
         return jax.lax.scan(lambda s, _: step(s), state, None, length=config.num_iterations)
 
     return train

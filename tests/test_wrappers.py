@@ -1,0 +1,238 @@
+"""The wrapper stack of `environments.make_env`: time limit, auto-reset, stats, NaN guard."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.base import Env, State
+
+from ppo_jax import environments
+from ppo_jax import envs as own_envs
+
+
+@functools.cache
+def _compiled(name, episode_length=None, reset="random", nan_termination=True):
+    env = environments.make_env(name, episode_length=episode_length, reset=reset,
+                                nan_termination=nan_termination)
+    return env, jax.jit(env.reset), jax.jit(env.step)
+
+
+def _run(name, num_steps, *, episode_length=None, reset="random", seed=0, actions=None,
+         nan_termination=True):
+    """Steps one env slot; returns the start state and the list of states after each step."""
+    env, reset_fn, step_fn = _compiled(name, episode_length, reset, nan_termination)
+    state = reset_fn(jax.random.key(seed))
+    start = state
+    if actions is None:
+        actions = np.random.default_rng(seed).uniform(-1, 1, (num_steps, env.action_size))
+    states = []
+    for t in range(num_steps):
+        state = step_fn(state, jnp.asarray(actions[t], jnp.float32))
+        states.append(state)
+    return start, states
+
+
+def test_truncation_exactly_at_the_time_limit():
+    _, states = _run("probe_value", 12, episode_length=5)
+    truncation = np.array([float(s.info["truncation"]) for s in states])
+    done = np.array([float(s.done) for s in states])
+    steps = np.array([int(s.info["steps"]) for s in states])
+    expected = np.zeros(12)
+    expected[[4, 9]] = 1.0  # the 5th and 10th steps
+    np.testing.assert_array_equal(truncation, expected)
+    np.testing.assert_array_equal(done, expected)
+    # The step counter counts within the episode and restarts after each end.
+    np.testing.assert_array_equal(steps, [1, 2, 3, 4, 0, 1, 2, 3, 4, 0, 1, 2])
+
+
+def test_reset_state_is_clean():
+    env, reset_fn, _ = _compiled("probe_value", 5)
+    state = reset_fn(jax.random.key(0))
+    assert float(state.done) == 0.0
+    assert float(state.info["truncation"]) == 0.0
+    assert int(state.info["steps"]) == 0
+    np.testing.assert_array_equal(state.info["final_obs"], state.obs)
+
+
+@pytest.mark.parametrize("episode_length", [None, 1, 5])
+def test_termination_is_not_truncation(episode_length):
+    """probe_bandit terminates every step, also when that step is at the time limit."""
+    _, states = _run("probe_bandit", 6, episode_length=episode_length)
+    for s in states:
+        assert float(s.done) == 1.0
+        assert float(s.info["truncation"]) == 0.0
+        assert int(s.info["steps"]) == 0
+
+
+def _raw_pendulum_obs_after(pipeline_state, actions):
+    raw = own_envs.make("pendulum")
+    state = State(pipeline_state=pipeline_state, obs=jnp.zeros(3), reward=jnp.zeros(()),
+                  done=jnp.zeros(()))
+    for action in actions:
+        state = raw.step(state, jnp.asarray(action, jnp.float32))
+    return np.asarray(state.obs)
+
+
+def test_final_obs_is_the_true_last_observation():
+    actions = np.random.default_rng(1).uniform(-2, 2, (7, 1))
+    start, states = _run("pendulum", 7, episode_length=5, actions=actions)
+    # On ordinary steps final_obs is just the next observation.
+    for s in states[:4]:
+        np.testing.assert_array_equal(s.info["final_obs"], s.obs)
+    ended = states[4]
+    assert float(ended.done) == 1.0 and float(ended.info["truncation"]) == 1.0
+    true_last = _raw_pendulum_obs_after(start.pipeline_state, actions[:5])
+    np.testing.assert_allclose(ended.info["final_obs"], true_last, rtol=1e-5, atol=1e-5)
+    # state.obs is the reset observation of the next episode, consistent with its physics.
+    assert not np.allclose(ended.obs, ended.info["final_obs"])
+    theta, theta_dot = np.asarray(ended.pipeline_state)
+    np.testing.assert_allclose(ended.obs, [np.cos(theta), np.sin(theta), theta_dot],
+                               rtol=1e-5, atol=1e-6)
+    assert abs(theta) <= np.pi and abs(theta_dot) <= 1.0
+    # The next episode continues from that reset state.
+    after = _raw_pendulum_obs_after(ended.pipeline_state, actions[5:6])
+    np.testing.assert_allclose(states[5].obs, after, rtol=1e-5, atol=1e-5)
+
+
+def _episode_starts(reset, seed=0, episodes=4, episode_length=3):
+    start, states = _run("pendulum", episodes * episode_length, episode_length=episode_length,
+                         reset=reset, seed=seed)
+    starts = [np.asarray(start.obs)]
+    starts += [np.asarray(s.obs) for s in states if float(s.done) > 0]
+    assert len(starts) == episodes + 1
+    return np.stack(starts)
+
+
+def test_random_reset_draws_fresh_starts():
+    starts = _episode_starts("random")
+    for i in range(len(starts)):
+        for j in range(i):
+            assert not np.allclose(starts[i], starts[j]), (i, j)
+
+
+def test_cached_reset_repeats_the_first_start():
+    starts = _episode_starts("cached")
+    for s in starts[1:]:
+        np.testing.assert_array_equal(s, starts[0])
+
+
+def test_cached_reset_differs_across_slots():
+    env, _, _ = _compiled("pendulum", 3, "cached")
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 2))
+    assert not np.allclose(states.obs[0], states.obs[1])
+
+
+def test_unknown_reset_mode():
+    with pytest.raises(ValueError, match="random"):
+        environments.make_env("pendulum", reset="sometimes")
+
+
+def test_episode_stats_report_the_sum_of_rewards():
+    _, states = _run("pendulum", 12, episode_length=5, seed=3)
+    running = 0.0
+    ends = 0
+    for t, s in enumerate(states):
+        running += float(s.reward)
+        if float(s.done) > 0:
+            assert float(s.info["ended_return"]) == pytest.approx(running, rel=1e-5)
+            assert float(s.info["ended_length"]) == 5.0
+            assert float(s.info["episode_return"]) == 0.0
+            assert float(s.info["episode_length"]) == 0.0
+            running = 0.0
+            ends += 1
+        else:
+            assert float(s.info["episode_return"]) == pytest.approx(running, rel=1e-5)
+            assert float(s.info["episode_length"]) == (t % 5) + 1
+    assert ends == 2
+
+
+class _NanAtStepThree(Env):
+    """Counts steps in pipeline_state; the third step's reward (or obs) is NaN."""
+
+    def __init__(self, nan_in="reward"):
+        self.nan_in = nan_in
+
+    def reset(self, rng):
+        del rng
+        zero = jnp.zeros((), jnp.float32)
+        return State(pipeline_state=zero, obs=jnp.full((2,), -1.0), reward=zero, done=zero)
+
+    def step(self, state, action):
+        count = state.pipeline_state + 1.0
+        bad = count == 3.0
+        obs = jnp.stack([count, jnp.sum(action)])
+        if self.nan_in == "obs":
+            obs = jnp.where(bad, jnp.nan, obs)
+            reward = jnp.ones((), jnp.float32)
+        else:
+            reward = jnp.where(bad, jnp.nan, 1.0)
+        return state.replace(pipeline_state=count, obs=obs, reward=reward,
+                             done=jnp.zeros((), jnp.float32))
+
+    @property
+    def observation_size(self):
+        return 2
+
+    @property
+    def action_size(self):
+        return 1
+
+    @property
+    def backend(self):
+        return "jax"
+
+
+@pytest.fixture
+def nan_envs(monkeypatch):
+    monkeypatch.setitem(own_envs.ENVS, "nan_reward", lambda: _NanAtStepThree("reward"))
+    monkeypatch.setitem(own_envs.ENVS, "nan_obs", lambda: _NanAtStepThree("obs"))
+
+
+def _step_nan_env(name, nan_termination):
+    env = environments.make_env(name, episode_length=10, nan_termination=nan_termination)
+    step = jax.jit(env.step)
+    state = jax.jit(env.reset)(jax.random.key(0))
+    states = []
+    for _ in range(4):
+        state = step(state, jnp.ones((1,)))
+        states.append(state)
+    return states
+
+
+@pytest.mark.parametrize("name", ["nan_reward", "nan_obs"])
+def test_nan_guard_terminates_the_episode(nan_envs, name):
+    states = _step_nan_env(name, nan_termination=True)
+    for s in states[:2]:
+        assert float(s.done) == 0.0 and float(s.info["nan"]) == 0.0
+        assert float(s.reward) == 1.0
+    bad = states[2]
+    assert float(bad.done) == 1.0
+    assert float(bad.info["truncation"]) == 0.0
+    assert float(bad.reward) == 0.0
+    assert float(bad.info["nan"]) == 1.0
+    assert np.all(np.isfinite(np.asarray(bad.obs)))
+    assert np.all(np.isfinite(np.asarray(bad.info["final_obs"])))
+    np.testing.assert_array_equal(bad.obs, [-1.0, -1.0])  # the reset observation
+    assert float(bad.info["ended_return"]) == 2.0
+    # The episode restarted: the next step is the new episode's first.
+    after = states[3]
+    assert float(after.done) == 0.0 and float(after.info["nan"]) == 0.0
+    np.testing.assert_array_equal(after.obs, [1.0, 1.0])
+    assert int(after.info["steps"]) == 1
+
+
+def test_nan_passes_through_without_the_guard(nan_envs):
+    states = _step_nan_env("nan_reward", nan_termination=False)
+    bad = states[2]
+    assert np.isnan(float(bad.reward))
+    assert float(bad.done) == 0.0
+    np.testing.assert_array_equal(bad.obs, [3.0, 1.0])
+
+
+def test_unknown_env_names_the_choices():
+    with pytest.raises(ValueError, match="env") as info:
+        environments.make_env("no_such_env")
+    for name in ("pendulum", "cartpole", "probe_bandit", "probe_value"):
+        assert name in str(info.value)
