@@ -15,7 +15,9 @@ with _contextlib.redirect_stdout(_io.StringIO()):
 from ppo_jax.config import PRESETS, Hyperparams, PPOConfig, make_config
 from ppo_jax.gae import gae, rewards_to_go
 from ppo_jax.losses import adapt_kl_beta, policy_loss, value_loss
+from ppo_jax.policy import load_policy
 from ppo_jax.rollout import Transition
+from ppo_jax.runner import train_and_log
 from ppo_jax.train import (
     TrainState,
     init,
@@ -27,6 +29,6 @@ from ppo_jax.train import (
 
 __all__ = [
     "PRESETS", "Hyperparams", "PPOConfig", "TrainState", "Transition", "adapt_kl_beta", "gae",
-    "init", "make_config", "make_train", "make_update_step", "policy_loss", "ppo_update",
-    "ppo_update_fn", "rewards_to_go", "value_loss",
+    "init", "load_policy", "make_config", "make_train", "make_update_step", "policy_loss",
+    "ppo_update", "ppo_update_fn", "rewards_to_go", "train_and_log", "value_loss",
 ]

@@ -46,12 +46,17 @@ class MetricsLog:
 
 
 class TensorBoardLog:
-    """Scalars to TensorBoard event files through tensorboardX, when it is installed."""
+    """Scalars to TensorBoard event files through tensorboardX, when it is installed.
 
-    def __init__(self, directory: str | os.PathLike):
+    `purge_step` (for a resumed run): TensorBoard hides the events of earlier writers in
+    `directory` at steps from `purge_step` on, so lines a killed run wrote after its last
+    checkpoint do not show twice.
+    """
+
+    def __init__(self, directory: str | os.PathLike, purge_step: int | None = None):
         from tensorboardX import SummaryWriter  # optional dependency
 
-        self._writer = SummaryWriter(os.fspath(directory))
+        self._writer = SummaryWriter(os.fspath(directory), purge_step=purge_step)
 
     def write(self, row: dict[str, Any]) -> None:
         step = int(row["step"])
@@ -70,6 +75,58 @@ def tensorboard_available() -> bool:
     except ImportError:
         return False
     return True
+
+
+class WandbLog:
+    """Optional Weights & Biases hook: the same rows as `metrics.jsonl`, keyed by env step.
+
+    Off unless asked for, and `wandb` is never a dependency: constructing one without it
+    installed raises ImportError saying so. `init_kwargs` go to `wandb.init` (entity,
+    group, tags, mode="offline", ...).
+    """
+
+    def __init__(self, project: str, config: dict[str, Any] | None = None,
+                 run_dir: str | os.PathLike | None = None, **init_kwargs: Any):
+        try:
+            import wandb  # optional dependency
+        except ImportError:
+            raise ImportError("the Weights & Biases hook needs the wandb package: "
+                              "pip install wandb") from None
+        self._run = wandb.init(project=project, config=config,
+                               dir=os.fspath(run_dir) if run_dir else None, **init_kwargs)
+
+    def write(self, row: dict[str, Any]) -> None:
+        values = {key: _clean(value) for key, value in row.items()
+                  if isinstance(_clean(value), (int, float)) and not isinstance(value, bool)}
+        self._run.log(values, step=int(row["step"]))
+
+    def close(self) -> None:
+        self._run.finish()
+
+
+def wandb_available() -> bool:
+    try:
+        import wandb  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def replay_metrics(path: str | os.PathLike, *loggers: Any) -> int:
+    """Writes every row of a finished run's `metrics.jsonl` to `loggers` (e.g. a
+    `WandbLog`), so a run trained without the hook can still be uploaded. Returns the
+    row count; a partial last line is skipped."""
+    count = 0
+    with open(path, encoding="utf-8") as f:
+        for line in f:
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            for logger in loggers:
+                logger.write(row)
+            count += 1
+    return count
 
 
 class Console:

@@ -1,0 +1,217 @@
+"""The tools around the trainer: plot, evaluate, render, transfer, TensorBoard events.
+
+One tiny pendulum run (module fixture) feeds the plot, evaluate and render scripts, which
+are called in-process through their `main`. The transfer check runs Brax's MJCF
+inverted pendulum on MJX for a few steps against native MuJoCo.
+"""
+
+from __future__ import annotations
+
+import glob
+import importlib.util
+import json
+import math
+import os
+import re
+import struct
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ppo_jax
+from ppo_jax import logging as log_lib
+from ppo_jax import plotting, render, transfer
+from ppo_jax.runner import train_and_log
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCALARS = ("episode_return", "policy_loss", "value_loss", "approx_kl", "kl_final",
+           "clip_fraction", "entropy", "sps", "wall_s")
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(f"script_{name}",
+                                                  os.path.join(ROOT, "scripts", f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> str:
+    out = str(tmp_path_factory.mktemp("tools") / "pendulum")
+    config = ppo_jax.make_config("pendulum", num_envs=4, unroll_length=32, num_minibatches=2,
+                                 num_epochs=2, total_steps=2048, log_every=1)
+    train_and_log(config, out, quiet=True)
+    return out
+
+
+def _rows(run: str) -> list[dict]:
+    with open(os.path.join(run, "metrics.jsonl"), encoding="utf-8") as f:
+        return [json.loads(line) for line in f]
+
+
+def _second_seed(run: str, where: str) -> str:
+    """A copy of `run` posing as seed 1, its returns shifted, for grouping tests."""
+    other = os.path.join(where, "seed1")
+    os.makedirs(other)
+    rows = _rows(run)
+    walls = [row["wall_s"] for row in rows if row["episode_return"] is not None]
+    wall_shift = 0.25 * (walls[-1] - walls[0])  # the return-vs-time ranges still overlap
+    with open(os.path.join(run, "config.json"), encoding="utf-8") as f:
+        config = json.load(f)
+    with open(os.path.join(other, "config.json"), "w", encoding="utf-8") as f:
+        json.dump({**config, "seed": 1}, f)
+    with open(os.path.join(other, "metrics.jsonl"), "w", encoding="utf-8") as f:
+        for row in rows:
+            if row["episode_return"] is not None:
+                row["episode_return"] += 100.0
+            row["wall_s"] += wall_shift
+            f.write(json.dumps(row) + "\n")
+        f.write('{"step": 99')  # a partial line, as a killed run leaves
+    return other
+
+
+def test_plot_writes_png_of_requested_size(run_dir, tmp_path):
+    from matplotlib.image import imread
+
+    other = _second_seed(run_dir, str(tmp_path))
+    out = str(tmp_path / "curves.png")
+    assert _script("plot").main([run_dir, other, "--out", out, "--width", "900",
+                                 "--height", "500", "--dpi", "100"]) == 0
+    image = imread(out)
+    assert image.shape[:2] == (500, 900)
+    assert float(np.std(image[..., :3])) > 0.01  # something was drawn
+
+    groups = plotting.group_runs(plotting.load_runs([run_dir, other]))
+    assert list(groups) == ["pendulum"] and len(groups["pendulum"]) == 2
+    x, mean, _, low, high = plotting.aggregate(groups["pendulum"], "step", "episode_return")
+    assert np.allclose(high - low, 100.0) and np.allclose(mean, low + 50.0)
+    wall = plotting.aggregate(groups["pendulum"], "wall_s", "episode_return")
+    assert wall is not None and np.all(np.diff(wall[0]) > 0)
+    labelled = plotting.group_runs(plotting.load_runs([f"a={run_dir}", f"b={other}"]))
+    assert list(labelled) == ["a", "b"]
+    by_seed = plotting.group_runs(plotting.load_runs([str(tmp_path), run_dir]), ["seed"])
+    assert sorted(by_seed) == ["0", "1"]
+
+
+def test_plot_missing_run_exits_2(tmp_path, capsys):
+    assert _script("plot").main([str(tmp_path / "nothing"), "--out",
+                                 str(tmp_path / "x.png")]) == 2
+    assert "no metrics.jsonl" in capsys.readouterr().err
+
+
+def test_evaluate_writes_json_with_finite_statistics(run_dir, tmp_path, capsys):
+    out = str(tmp_path / "eval.json")
+    assert _script("evaluate").main([run_dir, "--episodes", "3", "--out", out]) == 0
+    table = capsys.readouterr().out
+    assert "deterministic" in table and "stochastic" in table
+    with open(out, encoding="utf-8") as f:
+        report = json.load(f)
+    assert report["env"] == "pendulum" and report["episode_length"] == 200
+    for mode in ("deterministic", "stochastic"):
+        stats = report[mode]
+        for key in ("return_mean", "return_std", "return_min", "return_max", "length_mean",
+                    "length_std", "length_min", "length_max"):
+            assert math.isfinite(stats[key]), (mode, key)
+        assert stats["episodes"] == 3 and len(stats["returns"]) == 3
+        assert stats["lengths"] == [200, 200, 200]
+        assert stats["return_min"] <= stats["return_mean"] <= stats["return_max"] < 0
+    # Same start states, different action noise.
+    assert report["deterministic"]["returns"] != report["stochastic"]["returns"]
+
+
+def test_render_html_embeds_the_trajectory(run_dir, tmp_path, capsys):
+    out = str(tmp_path / "pendulum.html")
+    assert _script("render").main([run_dir, "--out", out, "--episode-length", "40"]) == 0
+    assert "40 steps" in capsys.readouterr().out
+    with open(out, encoding="utf-8") as f:
+        page = f.read()
+    match = re.search(r'<script type="application/json" id="ppo-jax-trajectory">(.*?)</script>',
+                      page, re.S)
+    data = json.loads(match.group(1))
+    assert data["env"] == "pendulum" and data["frames"] == 41 and data["steps"] == 40
+    theta = np.array(data["state"])[:, 0]
+    obs = np.array(data["obs"])
+    assert obs.shape == (41, 3) and len(data["actions"]) == 40
+    np.testing.assert_allclose(np.cos(theta), obs[:, 0], atol=1e-4)
+    np.testing.assert_allclose(np.sin(theta), obs[:, 1], atol=1e-4)
+    assert math.isclose(data["return"], sum(data["rewards"]), rel_tol=1e-3)
+    assert "frames[40]" in page and "frames[41]" not in page  # one animation frame each
+
+
+def _tensorboard_scalars(directory: str) -> dict[str, list[tuple[int, float]]]:
+    """Reads TFRecord event files: u64 length, u32 crc, Event proto, u32 crc."""
+    from tensorboardX.proto import event_pb2
+
+    scalars: dict[str, list[tuple[int, float]]] = {}
+    for path in sorted(glob.glob(os.path.join(directory, "events.out.tfevents.*"))):
+        with open(path, "rb") as f:
+            data = f.read()
+        offset = 0
+        while offset < len(data):
+            (length,) = struct.unpack("<Q", data[offset:offset + 8])
+            event = event_pb2.Event.FromString(data[offset + 12:offset + 12 + length])
+            offset += 12 + length + 4
+            for value in event.summary.value:
+                scalars.setdefault(value.tag, []).append((event.step, value.simple_value))
+    return scalars
+
+
+def test_tensorboard_events_hold_the_logged_scalars(run_dir):
+    scalars = _tensorboard_scalars(os.path.join(run_dir, "tensorboard"))
+    rows = _rows(run_dir)
+    for tag in SCALARS:
+        assert tag in scalars, tag
+        logged = {row["step"]: row[tag] for row in rows if row.get(tag) is not None}
+        written = dict(scalars[tag])
+        assert sorted(written) == sorted(logged), tag
+        for step, value in logged.items():
+            assert math.isclose(written[step], value, rel_tol=1e-5, abs_tol=1e-6), (tag, step)
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning", "ignore::DeprecationWarning")  # Brax's
+def test_transfer_to_native_mujoco_matches_mjx_on_an_mjcf_task():
+    config = ppo_jax.make_config(env="brax/inverted_pendulum", backend="mjx")
+
+    def policy(obs):  # a fixed linear controller is enough to exercise both simulators
+        return jnp.tanh(obs[..., 1:2] * 3.0 + obs[..., 3:4])
+
+    report = transfer.compare(config, policy, episodes=2, episode_length=6)
+    assert report["n_frames"] == 2 and report["episode_length"] == 6
+    assert report["reset_obs_max_abs_diff"] == 0.0  # same start states, same obs function
+    assert report["first_step_obs_max_abs_diff"] < 1e-4
+    assert report["native"]["lengths"] == report["brax"]["lengths"]
+    np.testing.assert_allclose(report["native"]["returns"], report["brax"]["returns"],
+                               rtol=1e-5)
+    assert "native mujoco" in transfer.format_table(report)
+
+
+def test_transfer_says_so_for_a_task_without_mjcf(run_dir, capsys):
+    assert _script("transfer").main([run_dir, "--episodes", "1"]) == 2
+    assert "not defined by an MJCF model" in capsys.readouterr().err
+
+
+def test_opengl_probe_reports_why_a_backend_fails():
+    backend, failures = render.opengl_backend(("no-such-gl-backend",), timeout=60)
+    assert backend is None and failures["no-such-gl-backend"]
+
+
+def test_wandb_hook_is_optional(tmp_path):
+    if log_lib.wandb_available():
+        pytest.skip("wandb is installed here")
+    with pytest.raises(ImportError, match="pip install wandb"):
+        log_lib.WandbLog("project")
+
+    class Collect:
+        def __init__(self):
+            self.rows = []
+
+        def write(self, row):
+            self.rows.append(row)
+
+    path = tmp_path / "metrics.jsonl"
+    path.write_text('{"step": 1, "x": 2.0}\n{"step": 2, "x": null}\n{"step": ')
+    collector = Collect()
+    assert log_lib.replay_metrics(path, collector) == 2
+    assert [row["step"] for row in collector.rows] == [1, 2]
