@@ -119,6 +119,22 @@ def test_restore_into_abstract_target_and_older_step(tmp_path):
     assert_bitwise_equal(restored, make_train_state(seed=1))
 
 
+def test_zero_size_leaves_round_trip(tmp_path):
+    # MJX physics states hold empty arrays (e.g. no contacts); orbax cannot write those.
+    state = {"empty": jnp.zeros((0, 3), jnp.float32), "empty_np": np.zeros((4, 0), np.int32),
+             "full": jnp.arange(6.0)}
+    with Checkpointer(tmp_path / "ckpt") as checkpointer:
+        checkpointer.save(1, state, {})
+        restored, _ = checkpointer.restore(state)
+    assert restored["empty"].shape == (0, 3) and restored["empty"].dtype == jnp.float32
+    assert isinstance(restored["empty_np"], np.ndarray) and restored["empty_np"].shape == (4, 0)
+    np.testing.assert_array_equal(restored["full"], state["full"])
+    bad_target = {**state, "empty": jnp.zeros((0, 4), jnp.float32)}
+    with Checkpointer(tmp_path / "ckpt") as checkpointer, pytest.raises(CheckpointError,
+                                                                        match="empty"):
+        checkpointer.restore(bad_target)
+
+
 def test_keep_two_keeps_only_the_last_two(tmp_path):
     state = make_train_state(seed=0)
     with Checkpointer(tmp_path, keep=2) as checkpointer:

@@ -185,6 +185,14 @@ def _abstract_stored(kind: str, leaf: Any) -> Any:
     return jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding)
 
 
+def _empty_value(kind: str, leaf: Any) -> Any:
+    """The value of a zero-size leaf, which is not written to disk."""
+    abstract = _abstract_stored(kind, leaf)
+    if isinstance(abstract, np.ndarray):
+        return abstract
+    return jax.device_put(np.zeros(abstract.shape, abstract.dtype), abstract.sharding)
+
+
 def _from_stored(kind: str, leaf: Any, value: Any) -> Any:
     if kind == "key":
         return jax.random.wrap_key_data(value, dtype=leaf.dtype)
@@ -210,13 +218,17 @@ class Checkpointer:
     Not thread-safe; one process writes a directory at a time.
     """
 
-    def __init__(self, directory: str | os.PathLike, keep: int = 3):
+    def __init__(self, directory: str | os.PathLike, keep: int = 3, *,
+                 cleanup_tmp: bool = True):
         """Opens (but does not create) a checkpoint directory.
 
         Args:
             directory: folder holding one sub-folder per saved step. Created on
                 the first ``save``.
             keep: how many of the newest checkpoints to keep, at least 1.
+            cleanup_tmp: delete the temporary folders of unfinished saves. False
+                for a reader beside a live run (e.g. loading a policy while it
+                trains), whose save in progress such a folder may be.
 
         Raises:
             ValueError: if ``keep`` is less than 1.
@@ -226,7 +238,8 @@ class Checkpointer:
         _silence_orbax()
         self.directory = os.path.abspath(os.fspath(directory))
         self.keep = keep
-        self._remove_unfinished_saves()
+        if cleanup_tmp:
+            self._remove_unfinished_saves()
         options = ocp.CheckpointManagerOptions(
             max_to_keep=None,  # pruned here, atomically; see _prune
             enable_async_checkpointing=False,
@@ -290,14 +303,17 @@ class Checkpointer:
             if isinstance(leaf, jax.ShapeDtypeStruct):
                 raise TypeError(f"cannot save {name}: a ShapeDtypeStruct holds no values")
             value = _stored_value(kind, leaf)
-            stored[f"leaf_{index:05d}"] = value
+            empty = int(np.prod(_shape(value))) == 0
+            if not empty:  # orbax cannot write zero-size arrays; the manifest suffices
+                stored[f"leaf_{index:05d}"] = value
             manifest_leaves.append(
                 {
                     "path": name,
                     "kind": kind,
                     "shape": list(_shape(leaf)),
                     "dtype": _dtype_name(kind, leaf),
-                    "crc32": _crc32(value),
+                    "crc32": None if empty else _crc32(value),
+                    "empty": empty,
                 }
             )
         manifest = {"format_version": _FORMAT_VERSION, "leaves": manifest_leaves}
@@ -408,9 +424,11 @@ class Checkpointer:
             )
         _check_match(where, described, saved_leaves)
 
+        empty = {name for name, leaf in saved_leaves.items() if leaf.get("empty")}
         abstract = {
             f"leaf_{index_of[name]:05d}": _abstract_stored(kind, leaf)
             for name, kind, leaf in described
+            if name not in empty
         }
         try:
             _read_every_value(os.path.join(self.directory, str(step), _STATE))
@@ -422,6 +440,9 @@ class Checkpointer:
 
         leaves = []
         for name, kind, leaf in described:
+            if name in empty:
+                leaves.append(_from_stored(kind, leaf, _empty_value(kind, leaf)))
+                continue
             value = stored[f"leaf_{index_of[name]:05d}"]
             expected_crc = saved_leaves[name]["crc32"]
             if expected_crc is not None:

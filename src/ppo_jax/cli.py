@@ -1,9 +1,11 @@
 """`ppo-jax-train`: the command line of `scripts/train.py`.
 
 Every `PPOConfig` field is a flag (underscores become dashes) whose help is the field's
-docstring. Flags override the preset, which overrides the defaults. A bad value prints one
-line naming the flag and exits with status 2; a failed run exits with 1; a run stopped by
-SIGTERM or Ctrl-C saves a checkpoint and exits with 0.
+docstring. Flags override the preset, which overrides the defaults. Exit status: 0 for a run
+finished, or stopped by SIGTERM or Ctrl-C (with a checkpoint and a line saying how to
+resume); 2 for bad input (a flag, a config, a run folder), with one line on stderr naming
+the flag; 1 for a failed run (non-finite numbers, an unexpected error), also one line; 130
+for a second Ctrl-C, which stops at once. `--verbose` raises instead, with the traceback.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import typing
 from collections.abc import Sequence
 from typing import Any
 
+from ppo_jax import runner
 from ppo_jax.config import PRESETS, PPOConfig, make_config
 
 _START = time.time()
@@ -111,74 +114,86 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+_RUN_OPTIONS = ("out", "resume", "quiet", "debug_nans", "no_tensorboard", "max_iterations")
+
+
 def _field_of(message: str) -> str | None:
     name = message.split(":", 1)[0].strip()
-    names = {f.name for f in dataclasses.fields(PPOConfig)} | {"preset", "out", "resume"}
+    names = {f.name for f in dataclasses.fields(PPOConfig)} | set(_RUN_OPTIONS) | {"preset"}
     return name if name in names else None
 
 
 def _config_error(message: str) -> str:
+    """`field: text` -> `--field: text`, so the line names the flag to change."""
     field = _field_of(message)
     if field is None:
         return message
     return f"{_flag(field)}: {message.split(':', 1)[1].strip()}"
 
 
+def _error(message: str) -> None:
+    print(f"ppo-jax-train: error: {message}", file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Runs the command line; returns the exit status (2 bad input, 1 failed run, 0 done).
+
+    Errors are one line on stderr; `--verbose` raises them instead (full traceback).
+    """
     parser = build_parser()
-    args = vars(parser.parse_args(argv))
+    try:
+        args = vars(parser.parse_args(argv))
+    except SystemExit as exit_:  # argparse: --help (0) or a bad flag (2, line printed)
+        return exit_.code if isinstance(exit_.code, int) else 2
     verbose = args.pop("verbose", False)
-    run_options = {key: args.pop(key) for key in ("out", "resume", "quiet", "debug_nans",
-                                                    "no_tensorboard", "max_iterations")
-                   if key in args}
+    options = {key: args.pop(key) for key in _RUN_OPTIONS if key in args}
     preset = args.pop("preset", None)
+    out = options.get("resume") or options.get("out")
     try:
-        if "resume" in run_options:
-            from ppo_jax import runner
-
-            if preset is not None:
-                parser.exit(2, "ppo-jax-train: error: --preset: not allowed with --resume "
-                            "(the run's config is saved in its folder)\n")
-            saved = runner.load_config(run_options["resume"])
-            config = saved.replace(**args) if args else None
-        else:
-            config = make_config(preset, **args)
-    except ValueError as error:
-        parser.exit(2, f"ppo-jax-train: error: {_config_error(str(error))}\n")
-    except Exception as error:  # a RunError from load_config
+        config, out = _config_and_folder(args, options, preset)
+        runner.train_and_log(
+            config, out, resume="resume" in options, start_time=_START,
+            quiet=options.get("quiet", False),
+            tensorboard=not options.get("no_tensorboard", False),
+            debug_nans=options.get("debug_nans", False),
+            max_iterations=options.get("max_iterations"))
+    except (runner.RunError, ValueError) as error:
         if verbose:
             raise
-        parser.exit(getattr(error, "exit_code", 2),
-                    f"ppo-jax-train: error: {_config_error(str(error))}\n")
-
-    from ppo_jax import runner
-
-    out = run_options.get("resume") or run_options.get("out")
-    if out is None:
-        out = os.path.join("runs", f"{config.env.replace('/', '_')}-{config.seed}")
-    try:
-        result = runner.train_and_log(
-            config, out, resume="resume" in run_options, start_time=_START,
-            quiet=run_options.get("quiet", False),
-            tensorboard=not run_options.get("no_tensorboard", False),
-            debug_nans=run_options.get("debug_nans", False),
-            max_iterations=run_options.get("max_iterations"))
-    except runner.RunError as error:
-        if verbose:
-            raise
-        print(f"ppo-jax-train: error: {_config_error(str(error))}", file=sys.stderr)
-        return error.exit_code
-    except ValueError as error:
-        if verbose:
-            raise
-        print(f"ppo-jax-train: error: {_config_error(str(error))}", file=sys.stderr)
-        return 2
+        _error(_config_error(str(error)))
+        return getattr(error, "exit_code", 2)
     except KeyboardInterrupt:
-        print("ppo-jax-train: interrupted before the first iteration; nothing to resume",
-              file=sys.stderr)
+        if verbose:
+            raise
+        hint = f"; resume with: ppo-jax-train --resume {out}" if out else ""
+        _error(f"interrupted; the latest checkpoint (if any) is intact{hint}")
         return 130
-    del result
+    except Exception as error:  # a bug or an environment problem: still one line
+        if verbose:
+            raise
+        first = str(error).strip().splitlines()
+        _error(f"{type(error).__name__}: {first[0] if first else ''} "
+               "(--verbose shows the traceback)")
+        return 1
     return 0
+
+
+def _config_and_folder(args: dict[str, Any], options: dict[str, Any], preset: str | None
+                       ) -> tuple[PPOConfig | None, str]:
+    """The config to run (None: the saved one) and the run folder; ValueError/RunError."""
+    if "resume" not in options:
+        config = make_config(preset, **args)
+        out = options.get("out") or os.path.join(
+            "runs", f"{config.env.replace('/', '_')}-{config.seed}")
+        return config, out
+    out = options["resume"]
+    if preset is not None:
+        raise runner.RunError("preset: not allowed with --resume (the run's config is saved "
+                              "in its folder)")
+    if "out" in options and os.path.abspath(options["out"]) != os.path.abspath(out):
+        raise runner.RunError(f"out: not allowed with --resume (the run folder is {out!r})")
+    saved = runner.load_config(out)
+    return (saved.replace(**args) if args else None), out
 
 
 if __name__ == "__main__":

@@ -45,6 +45,19 @@ class MetricsLog:
         self._file.close()
 
 
+class NullLog:
+    """Stands in for `MetricsLog` on the processes that do not write (all but process 0)."""
+
+    def write(self, row: dict[str, Any]) -> None:
+        del row
+
+    def offset(self) -> int:
+        return 0
+
+    def close(self) -> None:
+        pass
+
+
 class TensorBoardLog:
     """Scalars to TensorBoard event files through tensorboardX, when it is installed.
 

@@ -4,19 +4,29 @@
 run folder, the clock, signal handlers. The learning itself is `train.make_update_step`.
 
 Exactness of resume: a checkpoint holds the whole `TrainState` (params, optimizer state,
-statistics, KL beta, env state and current observations, PRNG key, iteration) plus, in its
-metadata, the byte offset of `metrics.jsonl` and the episode sums not yet logged. A resumed
-run truncates the metrics file to that offset and continues; on the same machine its final
-parameters are bitwise those of the run never interrupted.
+statistics, KL beta, env state and current observations, PRNG key, iteration) and, in its
+metadata, the byte length of `metrics.jsonl` at the save and the running sums of the
+iterations not yet logged. A resumed run truncates the metrics file to that length, carries
+on the sums, and draws evaluation keys from the iteration number, so it writes the same
+lines with the same values (timing fields aside) as the run never interrupted, and on the
+same machine its final parameters are bitwise the same. Checkpoints never force a log line:
+the lines a run writes depend only on its config.
+
+Failures: a non-finite loss, gradient norm or parameter (flags computed in the compiled
+step) stops the run before anything is saved from the bad iteration, so the latest
+checkpoint is the last good one.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
-import math
+import logging
 import os
+import shlex
 import signal
+import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -30,21 +40,27 @@ from ppo_jax import environments
 from ppo_jax import logging as log_lib
 from ppo_jax.config import PPOConfig
 from ppo_jax.evaluate import make_evaluator
-from ppo_jax.train import TrainState, init, make_update_step
+from ppo_jax.train import TrainState, init, make_update_step, update_step_fn
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
 CHECKPOINT_DIR = "checkpoints"
+TENSORBOARD_DIR = "tensorboard"
 # Fields that may differ between a run and its resumption: they change what is logged or
 # saved, never the learning.
 RESUMABLE_CHANGES = ("log_every", "eval_every", "eval_episodes", "checkpoint_every",
                      "keep_checkpoints", "devices")
-# Metrics averaged over the iterations between two log lines.
-_MEAN_KEYS = ("total_loss", "policy_loss", "value_loss", "entropy", "approx_kl", "kl",
-              "kl_final", "clip_fraction", "grad_norm", "explained_variance", "value_mean",
-              "reward_mean", "ratio_mean")
+# Per-iteration metrics that are summed over a log window (episode counts and sums) or
+# whose last value is logged; every other metric is averaged over the window.
+_SUM_KEYS = ("episodes", "episode_return_sum", "episode_length_sum", "nan_episodes")
 _LAST_KEYS = ("kl_beta", "learning_rate", "first_ratio")
-_FINITE_CHECKS = ("total_loss", "grad_norm", "params")
+# Per-iteration episode means, NaN when no episode ended: the log computes them from the
+# window's sums instead (and `--debug-nans` leaves them out, or every healthy run would stop).
+_NAN_WHEN_EMPTY = ("episode_return", "episode_length")
+_FINITE_CHECKS = {"total_loss": "loss", "grad_norm": "gradient norm", "params": "parameters"}
+# Evaluation keys are fold_in(fold_in(PRNGKey(seed), _EVAL_STREAM), iteration): a pure
+# function of the iteration, so a resumed run evaluates with the same keys.
+_EVAL_STREAM = 0x4556414C
 
 
 class RunError(Exception):
@@ -105,14 +121,24 @@ def _write_json_atomic(path: str, data: Any) -> None:
     os.replace(tmp, path)
 
 
+def _warn(text: str) -> None:
+    print(f"ppo-jax-train: {text}", file=sys.stderr, flush=True)
+
+
 @contextmanager
 def _stop_requests() -> Iterator[list[str]]:
-    """Turns SIGTERM and SIGINT into a request to stop at the next iteration boundary."""
+    """Turns SIGTERM and SIGINT into a request to stop at the next iteration boundary.
+
+    A second Ctrl-C raises KeyboardInterrupt at once (the latest checkpoint stays intact:
+    saves are atomic).
+    """
     requests: list[str] = []
     previous = {}
 
     def handler(signum, frame):
         del frame
+        if signum == signal.SIGINT and "SIGINT" in requests:
+            raise KeyboardInterrupt
         requests.append(signal.Signals(signum).name)
 
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -127,50 +153,80 @@ def _stop_requests() -> Iterator[list[str]]:
             signal.signal(sig, old)
 
 
+@contextmanager
+def _debug_nans(enabled: bool) -> Iterator[None]:
+    """JAX's NaN checking for the duration of the run (restored afterwards)."""
+    before = jax.config.jax_debug_nans
+    if enabled:
+        jax.config.update("jax_debug_nans", True)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_debug_nans", before)
+
+
 class _Window:
-    """Per-iteration device metrics since the last log line, fetched in one transfer."""
+    """Running sums of the per-iteration metrics since the last log line, on the host.
 
-    def __init__(self, sums: dict[str, float] | None = None):
-        self.items: list[dict[str, jax.Array]] = []
-        self.sums = dict(sums or {"episodes": 0.0, "episode_return_sum": 0.0,
-                                  "episode_length_sum": 0.0, "nan_episodes": 0.0})
+    Python floats (float64), added in iteration order; saved in every checkpoint, so a
+    resumed run continues the same sums and logs the same values.
+    """
 
-    def add(self, metrics: dict[str, jax.Array]) -> None:
-        self.items.append(metrics)
+    def __init__(self, saved: dict[str, Any] | None = None):
+        saved = saved or {}
+        self.iterations: int = int(saved.get("iterations", 0))
+        self.sums: dict[str, float] = {key: 0.0 for key in _SUM_KEYS}
+        self.sums.update(saved.get("sums", {}))
+        self.means: dict[str, float] = dict(saved.get("means", {}))
+        self.last: dict[str, float] = dict(saved.get("last", {}))
 
-    def fetch(self) -> list[dict[str, np.ndarray]]:
-        fetched = jax.device_get(self.items)
-        self.items = []
-        for row in fetched:
-            for key in self.sums:
-                self.sums[key] += float(row[key])
-        return fetched
+    def add(self, rows: list[dict[str, np.ndarray]]) -> None:
+        for row in rows:
+            self.iterations += 1
+            for key, value in row.items():
+                if key.startswith("finite_") or key in _NAN_WHEN_EMPTY:
+                    continue
+                if key in _SUM_KEYS:
+                    self.sums[key] += float(value)
+                elif key in _LAST_KEYS:
+                    self.last[key] = float(value)
+                else:
+                    self.means[key] = self.means.get(key, 0.0) + float(value)
+
+    def row(self) -> dict[str, Any]:
+        row: dict[str, Any] = {key: self.means[key] / self.iterations
+                               for key in sorted(self.means)}
+        row.update(sorted(self.last.items()))
+        count = self.sums["episodes"]
+        row["episodes"] = int(count)
+        row["episode_return"] = self.sums["episode_return_sum"] / count if count else None
+        row["episode_length"] = self.sums["episode_length_sum"] / count if count else None
+        row["nan_episodes"] = int(self.sums["nan_episodes"])
+        return row
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"iterations": self.iterations, "sums": dict(self.sums),
+                "means": dict(self.means), "last": dict(self.last)}
 
 
-def _row(fetched: list[dict[str, np.ndarray]], sums: dict[str, float]) -> dict[str, Any]:
-    row: dict[str, Any] = {}
-    for key in _MEAN_KEYS:
-        if key in fetched[0]:
-            row[key] = float(np.mean([float(r[key]) for r in fetched]))
-    for key in _LAST_KEYS:
-        if key in fetched[-1]:
-            row[key] = float(fetched[-1][key])
-    count = sums["episodes"]
-    row["episodes"] = int(count)
-    row["episode_return"] = sums["episode_return_sum"] / count if count else None
-    row["episode_length"] = sums["episode_length_sum"] / count if count else None
-    row["nan_episodes"] = int(sums["nan_episodes"])
-    return row
-
-
-def _check_finite(fetched: list[dict[str, np.ndarray]], first_iteration: int) -> None:
+def _check_finite(fetched: list[dict[str, np.ndarray]], first_iteration: int,
+                  batch_size: int, checkpointer: checkpoint_lib.Checkpointer) -> None:
     for offset, row in enumerate(fetched):
-        for name in _FINITE_CHECKS:
-            if not bool(row[f"finite_{name}"]):
-                raise RunError(
-                    f"non-finite {name.replace('_', ' ')} at iteration "
-                    f"{first_iteration + offset}; the run stopped and its last good checkpoint "
-                    "is kept", exit_code=1)
+        bad = [name for key, name in _FINITE_CHECKS.items() if not bool(row[f"finite_{key}"])]
+        if not bad:
+            continue
+        iteration = first_iteration + offset
+        names = " and ".join(bad) if len(bad) < 3 else f"{bad[0]}, {bad[1]} and {bad[2]}"
+        raise RunError(f"non-finite {names} at iteration {iteration} (step "
+                       f"{iteration * batch_size:,}); the run stopped; {_kept(checkpointer)}",
+                       exit_code=1)
+
+
+def _kept(checkpointer: checkpoint_lib.Checkpointer) -> str:
+    latest = checkpointer.latest_step()
+    if latest is None:
+        return "no checkpoint had been saved yet"
+    return f"the last good checkpoint, iteration {latest}, is kept in {checkpointer.directory}"
 
 
 def train_and_log(config: PPOConfig | None = None, out_dir: str | os.PathLike = "runs/run", *,
@@ -179,11 +235,15 @@ def train_and_log(config: PPOConfig | None = None, out_dir: str | os.PathLike = 
                   max_iterations: int | None = None) -> RunResult:
     """Trains `config` and writes the run folder (see DESIGN.md, "Files a run writes").
 
+    SIGTERM and SIGINT (Ctrl-C) stop the run at the next iteration boundary with a
+    checkpoint; `status` is then "interrupted" and `--resume` continues it exactly.
+
     Args:
       config: the run's config; with `resume`, None means the saved one, and a given one
         must agree with it except in the fields of `RESUMABLE_CHANGES`.
       out_dir: the run folder.
-      resume: continue the run in `out_dir` from its latest checkpoint.
+      resume: continue the run in `out_dir` from its latest readable checkpoint (from the
+        beginning when it stopped before saving any).
       start_time: `time.time()` at process start, so `wall_s` includes imports.
       quiet: no console output.
       tensorboard: also write TensorBoard events (when tensorboardX is installed).
@@ -200,31 +260,59 @@ def train_and_log(config: PPOConfig | None = None, out_dir: str | os.PathLike = 
     """
     start_time = time.time() if start_time is None else start_time
     out_dir = os.fspath(out_dir)
+    if max_iterations is not None and (not isinstance(max_iterations, int)
+                                       or max_iterations < 1):
+        raise RunError(f"max_iterations: must be a positive integer, got {max_iterations!r}")
     config = _resolve_config(config, out_dir, resume)
-    if debug_nans:
-        jax.config.update("jax_debug_nans", True)
     environments.make_base_env(config.env, config.backend)  # unknown env: fail before writing
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise RunError(f"out: {out_dir!r} is a file, not a folder")
 
-    os.makedirs(out_dir, exist_ok=True)
-    _write_json_atomic(os.path.join(out_dir, CONFIG_FILE), config.to_dict())
-    checkpointer = checkpoint_lib.Checkpointer(os.path.join(out_dir, CHECKPOINT_DIR),
-                                               keep=config.keep_checkpoints)
-    console = log_lib.Console(config.num_iterations * config.batch_size, quiet=quiet)
-    state = init(config, jax.random.PRNGKey(config.seed))
-    metadata: dict[str, Any] = {}
-    if resume:
+    with _stop_requests() as stop, _debug_nans(debug_nans):
         try:
-            _, state, metadata = checkpointer.restore_latest_valid(state)
-        except checkpoint_lib.CheckpointError as error:
-            raise RunError(f"resume: {error}") from None
+            os.makedirs(out_dir, exist_ok=True)
+        except OSError as error:
+            raise RunError(f"out: cannot write the run folder {out_dir!r}: "
+                           f"{error.strerror or error}") from None
+        checkpointer = checkpoint_lib.Checkpointer(os.path.join(out_dir, CHECKPOINT_DIR),
+                                                   keep=config.keep_checkpoints)
+        try:
+            return _run(config, out_dir, checkpointer, stop, resume=resume,
+                        start_time=start_time, quiet=quiet, tensorboard=tensorboard,
+                        debug_nans=debug_nans, max_iterations=max_iterations)
+        finally:
+            checkpointer.close()
+
+
+def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpointer,
+         stop: list[str], *, resume: bool, start_time: float, quiet: bool, tensorboard: bool,
+         debug_nans: bool, max_iterations: int | None) -> RunResult:
+    """The body of `train_and_log`, once the folder and the checkpointer are in place."""
+    # The fresh state is also the target of a restore: it gives the layout over devices.
+    state, metadata = init(config, jax.random.PRNGKey(config.seed)), {}
+    restored = _restore(checkpointer, state, out_dir) if resume else None
+    if restored is not None:
+        state, metadata = restored
+    # Several hosts: every process computes, only process 0 writes files and the console.
+    writer = jax.process_index() == 0
+    # Written once the resume is known to work (it may change the fields a resume may).
+    if writer:
+        _write_json_atomic(os.path.join(out_dir, CONFIG_FILE), config.to_dict())
     iteration = int(metadata.get("iteration", 0))
     wall_offset = float(metadata.get("wall_s", 0.0))
-    metrics_log = log_lib.MetricsLog(os.path.join(out_dir, METRICS_FILE),
-                                     offset=metadata.get("metrics_offset", 0 if not resume
-                                                         else None) if resume else 0)
-    tb_log = (log_lib.TensorBoardLog(os.path.join(out_dir, "tensorboard"))
-              if tensorboard and log_lib.tensorboard_available() else None)
-    window = _Window(metadata.get("pending_sums"))
+    batch_size = config.batch_size
+    metrics_log = (_open_metrics(os.path.join(out_dir, METRICS_FILE),
+                                 int(metadata.get("metrics_offset", 0)))
+                   if writer else log_lib.NullLog())
+    tb_log = None
+    if writer and tensorboard and log_lib.tensorboard_available():
+        # On resume, TensorBoard hides the events a killed process wrote after the checkpoint.
+        tb_log = log_lib.TensorBoardLog(os.path.join(out_dir, TENSORBOARD_DIR),
+                                        purge_step=iteration * batch_size + 1 if resume
+                                        else None)
+    console = log_lib.Console(config.num_iterations * batch_size, quiet=quiet or not writer)
+    window = _Window(metadata.get("window"))
+    resume_hint = f"resume with: ppo-jax-train --resume {shlex.quote(out_dir)}"
 
     def wall() -> float:
         return wall_offset + time.time() - start_time
@@ -232,76 +320,196 @@ def train_and_log(config: PPOConfig | None = None, out_dir: str | os.PathLike = 
     def save() -> None:
         checkpointer.save(iteration, state, {
             "iteration": iteration, "metrics_offset": metrics_log.offset(),
-            "pending_sums": window.sums, "wall_s": wall(), "config": config.to_dict()})
+            "window": window.to_dict(), "wall_s": wall(), "config": config.to_dict()})
 
-    update_step = make_update_step(config)
-    compile_start = time.time()
-    compiled = update_step.lower(state).compile()
-    compile_s = time.time() - compile_start
-    evaluator = make_evaluator(config) if config.eval_every else None
-    eval_key = jax.random.PRNGKey(config.seed + 1)
+    def result(status: str, compile_s: float, last_eval: float | None = None,
+               last_row: dict[str, Any] | None = None) -> RunResult:
+        return RunResult(state=state, status=status, iterations=iteration,
+                         steps=iteration * batch_size, wall_s=wall(), compile_s=compile_s,
+                         final_eval_return=last_eval, last_row=last_row)
 
-    status = "finished"
-    last_row: dict[str, Any] | None = None
-    last_eval: float | None = None
-    window_start_iteration, window_start_time = iteration, time.time()
-    this_call = 0
     try:
-        with _stop_requests() as stop:
-            while iteration < config.num_iterations:
+        if iteration >= config.num_iterations:
+            console.message(f"the run in {out_dir} is already finished "
+                            f"({iteration} iterations, {iteration * batch_size:,} steps)")
+            return result("finished", 0.0)
+        update_step = make_update_step(config)
+        if debug_nans:
+            update_step = jax.jit(_without_nan_metrics(update_step))
+        compile_start = time.time()
+        compiled = update_step.lower(state).compile()
+        if debug_nans:  # through `jit`, which JAX checks (it does not check `compiled`)
+            compiled = _checked_step(update_step, config)
+        evaluator = make_evaluator(config) if config.eval_every else None
+        compile_s = time.time() - compile_start
+        eval_stream = jax.random.fold_in(jax.random.PRNGKey(config.seed), _EVAL_STREAM)
+
+        if stop:  # asked to stop while compiling
+            if iteration not in checkpointer.all_steps():
+                save()
+            console.message(f"stopped by {stop[0]} at iteration {iteration}; {resume_hint}")
+            return result("interrupted", compile_s)
+
+        last_row: dict[str, Any] | None = None
+        last_eval: float | None = None
+        pending: list[dict[str, jax.Array]] = []
+        window_start_iteration, window_start_time = iteration, time.time()
+        this_call = 0
+        while iteration < config.num_iterations:
+            try:
                 state, metrics = compiled(state)
-                window.add(metrics)
-                iteration += 1
-                this_call += 1
-                at_end = iteration == config.num_iterations
-                stopping = bool(stop) or (max_iterations is not None
-                                          and this_call >= max_iterations)
-                checkpoint_due = (config.checkpoint_every
-                                  and iteration % config.checkpoint_every == 0)
-                if iteration % config.log_every and not (at_end or stopping or checkpoint_due):
-                    continue
-                fetched = window.fetch()
-                _check_finite(fetched, window_start_iteration + 1)
+            except FloatingPointError as error:  # raised by --debug-nans
+                raise RunError(f"--debug-nans: {_first_line(error)} in iteration "
+                               f"{iteration + 1}; the run stopped; {_kept(checkpointer)}",
+                               exit_code=1) from None
+            pending.append(metrics)
+            iteration += 1
+            this_call += 1
+            at_end = iteration == config.num_iterations
+            stopping = bool(stop) or (max_iterations is not None
+                                      and this_call >= max_iterations)
+            eval_due = evaluator is not None and (iteration % config.eval_every == 0
+                                                  or at_end)
+            log_due = iteration % config.log_every == 0 or eval_due or at_end
+            checkpoint_due = (at_end or stopping or (
+                config.checkpoint_every and iteration % config.checkpoint_every == 0))
+            if not (log_due or checkpoint_due):
+                continue
+            fetched = jax.device_get(pending)
+            pending = []
+            _check_finite(fetched, iteration - len(fetched) + 1, batch_size, checkpointer)
+            window.add(fetched)
+            if log_due:
                 now = time.time()
-                steps_done = (iteration - window_start_iteration) * config.batch_size
-                row = {"iteration": iteration, "step": iteration * config.batch_size,
-                       **_row(fetched, window.sums),
-                       "sps": steps_done / max(now - window_start_time, 1e-9),
+                row = {"iteration": iteration, "step": iteration * batch_size, **window.row(),
+                       "sps": ((iteration - window_start_iteration) * batch_size
+                               / max(now - window_start_time, 1e-9)),
                        "wall_s": wall()}
-                if evaluator is not None and (iteration % config.eval_every == 0 or at_end):
-                    eval_key, key = jax.random.split(eval_key)
-                    result = jax.device_get(evaluator(state.params, state.obs_stats, key))
-                    last_eval = float(np.mean(result["returns"]))
+                if eval_due:
+                    key = jax.random.fold_in(eval_stream, iteration)
+                    returns = jax.device_get(evaluator(state.params, state.obs_stats,
+                                                       key)["returns"])
+                    last_eval = float(np.mean(returns))
                     row["eval_return"] = last_eval
-                    row["eval_return_std"] = float(np.std(result["returns"]))
+                    row["eval_return_std"] = float(np.std(returns))
                 row["compile_s"] = compile_s
                 metrics_log.write(row)
                 if tb_log is not None:
                     tb_log.write(row)
                 console.update(row)
                 last_row = row
-                window.sums = {k: 0.0 for k in window.sums}
+                window = _Window()
                 window_start_iteration, window_start_time = iteration, time.time()
-                if checkpoint_due or at_end or stopping:
-                    save()
-                if stopping and not at_end:
-                    status = "interrupted"
-                    reason = stop[0] if stop else f"max_iterations={max_iterations}"
-                    console.message(f"stopped by {reason} at step {iteration * config.batch_size:,}"
-                                    f"; resume with: ppo-jax-train --resume {out_dir}")
-                    break
+            if checkpoint_due:
+                save()
+            if stopping and not at_end:
+                reason = stop[0] if stop else f"max_iterations={max_iterations}"
+                console.message(f"stopped by {reason} at iteration {iteration} (step "
+                                f"{iteration * batch_size:,}); checkpoint saved; "
+                                f"{resume_hint}")
+                return result("interrupted", compile_s, last_eval, last_row)
     finally:
         metrics_log.close()
         if tb_log is not None:
             tb_log.close()
-        checkpointer.close()
-    if status == "finished":
-        console.message(f"done: {iteration * config.batch_size:,} steps in {wall():.1f}s"
-                        + (f", final return {last_row['episode_return']:.1f}"
-                           if last_row and last_row.get("episode_return") is not None else ""))
-    return RunResult(state=state, status=status, iterations=iteration,
-                     steps=iteration * config.batch_size, wall_s=wall(), compile_s=compile_s,
-                     final_eval_return=last_eval, last_row=last_row)
+    console.message(f"done: {iteration * batch_size:,} steps in {wall():.1f}s"
+                    + (f", final return {last_row['episode_return']:.1f}"
+                       if last_row and last_row.get("episode_return") is not None else ""))
+    return result("finished", compile_s, last_eval, last_row)
+
+
+def _restore(checkpointer: checkpoint_lib.Checkpointer, target: TrainState, out_dir: str
+             ) -> tuple[TrainState, dict[str, Any]] | None:
+    """The latest readable checkpoint's state and metadata; None when the run saved none.
+
+    Damaged checkpoints are moved aside (to `<step>.corrupt`); when an older one loads,
+    each gets a line on stderr; when none does, the one-line error says so.
+    """
+    directory = checkpointer.directory
+    names = os.listdir(directory) if os.path.isdir(directory) else []
+    steps = checkpointer.all_steps()
+    if not steps:
+        if any(".corrupt" in name for name in names):
+            raise RunError(f"resume: no readable checkpoint in {directory} (the damaged "
+                           "ones were moved aside as <step>.corrupt)")
+        _warn(f"resume: the run in {out_dir} stopped before its first checkpoint; "
+              "starting it again from the beginning")
+        return None
+    reasons = _Collect()
+    checkpoint_logger = logging.getLogger(checkpoint_lib.__name__)
+    checkpoint_logger.addHandler(reasons)
+    propagate, checkpoint_logger.propagate = checkpoint_logger.propagate, False
+    try:
+        step, state, metadata = checkpointer.restore_latest_valid(target)
+    except checkpoint_lib.CheckpointError as error:
+        moved = len(checkpointer.all_steps()) < len(steps)
+        raise RunError(f"resume: {error}" + ("; the damaged ones are kept as <step>.corrupt"
+                                             if moved else "")) from None
+    finally:
+        checkpoint_logger.removeHandler(reasons)
+        checkpoint_logger.propagate = propagate
+    skipped = [s for s in reversed(steps) if s > step]
+    for skipped_step, reason in zip(skipped, reasons.messages, strict=False):
+        _warn(f"resume: checkpoint {skipped_step} is damaged and was moved aside to "
+              f"{skipped_step}.corrupt ({reason})")
+    if skipped:
+        _warn(f"resume: continuing from checkpoint {step}, the newest readable one")
+    return state, metadata
+
+
+class _Collect(logging.Handler):
+    """Keeps the reasons the checkpoint module logs for the checkpoints it skips."""
+
+    def __init__(self):
+        super().__init__(logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        reason = record.args[0] if isinstance(record.args, tuple) and record.args else None
+        self.messages.append(str(reason) if reason is not None else record.getMessage())
+
+
+def _open_metrics(path: str, offset: int) -> log_lib.MetricsLog:
+    """The metrics file, cut back to `offset` bytes (the length recorded with the checkpoint)."""
+    size = os.path.getsize(path) if os.path.exists(path) else 0
+    if size < offset:
+        _warn(f"resume: {path} is shorter ({size} bytes) than when the checkpoint was saved "
+              f"({offset} bytes); appending to it as it is")
+        return log_lib.MetricsLog(path)
+    return log_lib.MetricsLog(path, offset=offset)
+
+
+def _checked_step(update_step: Any, config: PPOConfig) -> Any:
+    """The step under `--debug-nans`: an iteration that goes non-finite is re-run checked.
+
+    JAX checks the outputs of a jitted function, and on a NaN re-runs it op by op to raise
+    FloatingPointError naming the operation; but (jax 0.10) only on calls that take the
+    Python path, which repeated calls to one function skip. So an iteration whose finite
+    flags are down is run again through a fresh `jit` of the plain (unjitted) step, whose
+    first call is checked and whose op-by-op re-run reaches inside it.
+    """
+    plain_step = _without_nan_metrics(functools.partial(update_step_fn, config=config))
+
+    def step(state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
+        new_state, metrics = update_step(state)
+        if not all(bool(metrics[f"finite_{key}"]) for key in _FINITE_CHECKS):
+            jax.jit(plain_step)(state)
+        return new_state, metrics
+
+    return step
+
+
+def _without_nan_metrics(update_step: Any) -> Any:
+    def step(state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
+        state, metrics = update_step(state)
+        return state, {k: v for k, v in metrics.items() if k not in _NAN_WHEN_EMPTY}
+
+    return step
+
+
+def _first_line(error: BaseException) -> str:
+    lines = str(error).strip().splitlines()
+    return lines[0] if lines else type(error).__name__
 
 
 def _resolve_config(config: PPOConfig | None, out_dir: str, resume: bool) -> PPOConfig:
@@ -311,7 +519,7 @@ def _resolve_config(config: PPOConfig | None, out_dir: str, resume: bool) -> PPO
             return saved
         diffs = config_differences(saved, config)
         if diffs:
-            raise RunError(f"resume: the config differs from the run in {out_dir}: "
+            raise RunError(f"resume: the config differs from the run in {out_dir} in "
                            + "; ".join(diffs))
         return config
     if config is None:
@@ -320,13 +528,9 @@ def _resolve_config(config: PPOConfig | None, out_dir: str, resume: bool) -> PPO
                 if os.path.exists(os.path.join(out_dir, name))]
     if existing:
         raise RunError(f"out: {out_dir!r} already holds a run ({', '.join(existing)}); "
-                       f"continue it with --resume {out_dir} or choose another --out")
+                       f"continue it with --resume {shlex.quote(out_dir)} or choose another "
+                       "--out")
     return config
 
 
-def steps_to_text(steps: int) -> str:
-    return f"{steps:,}" if steps < 1e6 else f"{steps / 1e6:.1f}M"
-
-
-__all__ = ["RunError", "RunResult", "config_differences", "load_config", "train_and_log",
-           "math"]
+__all__ = ["RunError", "RunResult", "config_differences", "load_config", "train_and_log"]
