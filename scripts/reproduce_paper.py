@@ -1,0 +1,1095 @@
+#!/usr/bin/env python3
+"""Reproduce Schulman et al. (2017): the surrogate-objective Table 1 and the Figure 3 comparison.
+
+Two experiments on the Brax versions of the paper's seven MuJoCo tasks, 1M env steps a run:
+
+- ``table1``: 11 surrogate settings x 3 seeds. Every setting is one case of the general
+  objective ``clip_kl`` (``-mean(min(r A, clip(r, 1-eps, 1+eps) A) - beta KL)``) with its
+  own traced ``clip_eps`` (``inf``: no clipping), starting ``kl_beta`` (0: no penalty) and
+  ``kl_target`` (> 0: beta adapts), so the 33 runs of a task are ONE
+  ``jax.jit(jax.vmap(train))`` program over stacked keys, ``Hyperparams`` and betas.
+- ``compare``: PPO (clip 0.2) against vanilla policy gradient (objective ``pg``, one epoch
+  of minibatch steps) and A2C (objective ``pg``, one full-batch gradient step per batch).
+  Epochs and minibatches are static, so these are three programs per task, seeds vmapped.
+  PPO's runs are taken from Table 1's ``clip_0.2`` lanes when those exist with the same
+  shapes (``clip_kl`` with eps 0.2 and beta 0 is the clip objective); ``--no-reuse-ppo``
+  runs them anew.
+
+Paper hyperparameters (Table 3): horizon 2048 split across ``--num-envs`` actors (64 x 32
+steps), Adam 3e-4, 10 epochs, minibatch 64, gamma 0.99, lambda 0.95, 64-64 tanh policy with
+state-independent log std, separate 64-64 value net, no entropy bonus, KL beta starting at 1;
+the library's defaults for the rest (observation and reward normalisation, advantage
+normalisation, gradient-norm clip 0.5, Adam eps 1e-5, no learning-rate annealing).
+
+A run's score is the mean return of its last 100 finished episodes, computed from the
+per-iteration episode sums (the runs keep no per-episode returns): whole iterations are
+taken from the end until they hold at least 100 episodes, so the mean is over the last 100
+episodes and the other episodes that ended in the oldest of those iterations (at 1000-step
+episodes and 2048 steps an iteration, about 2 more).
+The random policy (uniform actions in the env's action range) is scored on 100 episodes.
+Per task, scores are shifted and scaled so random = 0 and the best setting (mean over seeds)
+= 1; a setting's score is the mean over its 21 normalised runs.
+
+The work is a list of jobs, one compiled program each: ``table1:<task>`` (33 lanes),
+``random:<task>`` and ``compare:<task>:<algorithm>`` (3 lanes). Each job's results are saved
+under ``OUT/raw/`` as it finishes and reused by any later call with the same shapes
+(``--resume DIR`` also reads ``DIR/raw``), so the GPU work can be split over several commands,
+and ``--time-budget`` starts no job whose estimate would pass it. ``--workers N`` runs the
+jobs in N child processes, child i alone on GPU i, longest estimate first. The tables are
+built from whatever tasks are finished.
+
+    python scripts/reproduce_paper.py --toy                          # CPU test size
+    python scripts/reproduce_paper.py --dry-run [--workers 8]        # GPU time estimate
+    python scripts/reproduce_paper.py --experiment both --out results
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import math
+import os
+import pathlib
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any, NamedTuple
+
+
+def _installed(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except ModuleNotFoundError:  # a missing parent package
+        return False
+
+
+def _avoid_cpu_scheduler_deadlock() -> None:
+    """Turns off XLA's concurrency-optimised CPU scheduler on machines without CUDA.
+
+    With it (jax 0.10.2, 2 cores), some vmapped runs deadlock at 0% CPU: 4 lanes of
+    point_reach x 4096 steps hang, 3 lanes or 512 steps do not. Set before JAX starts its
+    backend; GPU machines are left alone (an XLA flag it does not know would abort there).
+    """
+    flag = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+    cuda = any(_installed(name) for name in ("jax_cuda12_plugin", "jax_cuda13_plugin",
+                                             "jax_plugins.xla_cuda12",
+                                             "jax_plugins.xla_cuda13"))
+    if not cuda and flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flag}".strip()
+
+
+if __name__ == "__main__":  # not on import (tests), where JAX may already be running
+    _avoid_cpu_scheduler_deadlock()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import ppo_jax  # noqa: E402
+from ppo_jax import environments  # noqa: E402
+
+PAPER_TASKS = ("brax/halfcheetah", "brax/hopper", "brax/inverted_double_pendulum",
+               "brax/inverted_pendulum", "brax/reacher", "brax/swimmer", "brax/walker2d")
+TOY_TASKS = ("pendulum", "point_reach")
+
+
+class Setting(NamedTuple):
+    """One surrogate of Table 1 as a case of the "clip_kl" objective."""
+
+    clip_eps: float   # inf: no clipping
+    kl_beta: float    # starting beta; 0: no penalty
+    kl_target: float  # > 0: beta adapts towards it; 0: beta stays fixed
+
+
+INF = float("inf")
+TABLE1_SETTINGS: dict[str, Setting] = {
+    "no_clip": Setting(INF, 0.0, 0.0),
+    "clip_0.1": Setting(0.1, 0.0, 0.0),
+    "clip_0.2": Setting(0.2, 0.0, 0.0),
+    "clip_0.3": Setting(0.3, 0.0, 0.0),
+    "adaptive_kl_0.003": Setting(INF, 1.0, 0.003),
+    "adaptive_kl_0.01": Setting(INF, 1.0, 0.01),
+    "adaptive_kl_0.03": Setting(INF, 1.0, 0.03),
+    "fixed_kl_0.3": Setting(INF, 0.3, 0.0),
+    "fixed_kl_1": Setting(INF, 1.0, 0.0),
+    "fixed_kl_3": Setting(INF, 3.0, 0.0),
+    "fixed_kl_10": Setting(INF, 10.0, 0.0),
+}
+PAPER_TABLE1 = {
+    "no_clip": -0.39, "clip_0.1": 0.76, "clip_0.2": 0.82, "clip_0.3": 0.70,
+    "adaptive_kl_0.003": 0.68, "adaptive_kl_0.01": 0.74, "adaptive_kl_0.03": 0.71,
+    "fixed_kl_0.3": 0.62, "fixed_kl_1": 0.71, "fixed_kl_3": 0.72, "fixed_kl_10": 0.69,
+}
+TOY_SETTINGS = ("no_clip", "clip_0.2")
+
+# Static config changes per algorithm of the comparison (over the "paper_brax" preset).
+ALGORITHMS: dict[str, dict[str, Any]] = {
+    "ppo_clip": dict(objective="clip", clip_eps=0.2),
+    "vanilla_pg": dict(objective="pg", num_epochs=1),
+    "a2c": dict(objective="pg", num_epochs=1, num_minibatches=1),
+}
+ALGORITHM_NOTES = {
+    "ppo_clip": "PPO, clipped surrogate eps 0.2, 10 epochs of minibatch-64 Adam steps",
+    "vanilla_pg": "vanilla policy gradient: -mean(log pi A), one epoch of minibatch-64 steps",
+    "a2c": "A2C: -mean(log pi A) with the critic's GAE, one full-batch Adam step per batch",
+}
+
+# Faster backend per task, from the raw env-step rates measured on an H100 at 2112 envs
+# (issue 4; shared/GPU.md): env steps per second, random actions.
+RAW_ENV_RATES = {
+    "brax/halfcheetah": {"generalized": 124e3, "mjx": 94e3},
+    "brax/hopper": {"generalized": 445e3, "mjx": 151e3},
+    "brax/walker2d": {"generalized": 387e3, "mjx": 122e3},
+    "brax/reacher": {"generalized": 253e3, "mjx": 419e3},
+    "brax/inverted_pendulum": {"generalized": 124e3, "mjx": 1.04e6},
+    "brax/inverted_double_pendulum": {"generalized": 95e3, "mjx": 1.07e6},
+    "brax/swimmer": {"mjx": 4e5},  # not measured: a guess (ours, mjx only)
+}
+RATE_REFERENCE_ENVS = 2112
+DEFAULT_BACKENDS = {task: max(rates, key=rates.get) for task, rates in RAW_ENV_RATES.items()}
+# Gym's v1 time limits: 1000 steps, except Reacher's 50 (Brax's reacher defaults to 1000).
+DEFAULT_EPISODE_LENGTHS = {"brax/reacher": 50}
+# Assumptions of the time estimate (not measured): one vmapped SGD step of the 64-64 nets,
+# one compile of the whole run, one compile of the random-policy rollout.
+EST_SGD_STEP_S = 2.5e-4
+EST_COMPILE_S = 40.0
+EST_RANDOM_COMPILE_S = 15.0
+
+CAVEAT = ("The tasks are Brax's versions of the paper's Gym v1 MuJoCo tasks (our own MJX "
+          "Swimmer), with different models, rewards, termination rules and physics engines, "
+          "so raw returns do not compare with the paper's and normalised scores compare "
+          "only in their ordering and rough size.")
+
+
+# ----------------------------------------------------------------------------- scoring
+
+def last_episodes_mean(return_sums: np.ndarray, episode_counts: np.ndarray,
+                       num_episodes: int = 100) -> float:
+    """Mean return of (about) the last `num_episodes` episodes from per-iteration sums.
+
+    Args:
+      return_sums: `[iterations]` sum of the returns of the episodes that ended in each
+        iteration.
+      episode_counts: `[iterations]` how many episodes ended in each iteration.
+      num_episodes: how many final episodes to average.
+
+    Returns:
+      The total return over total count of the fewest final iterations that hold at least
+      `num_episodes` episodes (all iterations when the run has fewer); NaN with no episode.
+    """
+    counts = np.cumsum(np.asarray(episode_counts, np.float64)[::-1])
+    sums = np.cumsum(np.asarray(return_sums, np.float64)[::-1])
+    if counts.size == 0 or counts[-1] <= 0:
+        return float("nan")
+    index = min(int(np.searchsorted(counts, num_episodes)), counts.size - 1)
+    return float(sums[index] / counts[index])
+
+
+def normalize(score: float, random_score: float, best_score: float) -> float:
+    """Affine map of a task's raw score: the random policy's to 0, the best setting's to 1."""
+    return (score - random_score) / (best_score - random_score)
+
+
+def normalized_scores(per_task: dict[str, dict[str, list[float]]],
+                      random_scores: dict[str, float]
+                      ) -> tuple[dict[str, float], dict[str, dict[str, list[float]]]]:
+    """Table 1's scores from raw run scores.
+
+    Args:
+      per_task: task -> setting -> the raw scores of its seeds.
+      random_scores: task -> the random policy's raw score.
+
+    Returns:
+      (setting -> mean normalised score over every task and seed, task -> setting -> the
+      normalised seed scores). Per task, the best setting is the one whose mean over seeds
+      is highest.
+    """
+    normalized: dict[str, dict[str, list[float]]] = {}
+    for task, settings in per_task.items():
+        best = max(float(np.mean(seeds)) for seeds in settings.values())
+        normalized[task] = {name: [normalize(s, random_scores[task], best) for s in seeds]
+                            for name, seeds in settings.items()}
+    names = list(next(iter(per_task.values()))) if per_task else []
+    averages = {name: float(np.mean([v for task in normalized.values() for v in task[name]]))
+                for name in names}
+    return averages, normalized
+
+
+def degenerate_tasks(per_task: dict[str, dict[str, list[float]]],
+                     random_scores: dict[str, float]) -> list[str]:
+    """Tasks whose best setting does not beat the random policy (normalisation flips)."""
+    return [task for task, settings in per_task.items()
+            if max(float(np.mean(s)) for s in settings.values()) <= random_scores[task]]
+
+
+def binned_curve(return_sums: np.ndarray, episode_counts: np.ndarray, steps_per_iteration: int,
+                 points: int) -> tuple[list[int], list[float | None]]:
+    """A learning curve: mean episode return in `points` equal windows of iterations.
+
+    Returns:
+      (env steps at the end of each window, mean return of the episodes that ended in it,
+      None where none did).
+    """
+    iterations = len(return_sums)
+    edges = np.linspace(0, iterations, min(points, iterations) + 1).round().astype(int)
+    steps, returns = [], []
+    for start, stop in zip(edges[:-1], edges[1:], strict=True):
+        count = float(np.sum(episode_counts[start:stop]))
+        steps.append(int(stop) * steps_per_iteration)
+        returns.append(float(np.sum(return_sums[start:stop]) / count) if count > 0 else None)
+    return steps, returns
+
+
+# ----------------------------------------------------------------------------- running
+
+class RunSpec(NamedTuple):
+    """What fixes a task's program; cached results are reused only when it matches."""
+
+    task: str
+    backend: str | None
+    episode_length: int | None
+    num_envs: int
+    horizon: int
+    minibatch_size: int
+    steps: int
+    seeds: tuple[int, ...]
+
+
+def task_config(spec: RunSpec, **changes: Any) -> ppo_jax.PPOConfig:
+    """The paper's settings ("paper_brax" preset) for one task, with `changes` on top."""
+    values = dict(env=spec.task, backend=spec.backend, episode_length=spec.episode_length,
+                  num_envs=spec.num_envs, unroll_length=spec.horizon // spec.num_envs,
+                  num_minibatches=spec.horizon // spec.minibatch_size,
+                  total_steps=spec.steps, seed=0)
+    values.update(changes)
+    return ppo_jax.make_config("paper_brax", **values)
+
+
+def lane_inputs(config: ppo_jax.PPOConfig, settings: list[str], seeds: tuple[int, ...]
+                ) -> tuple[jax.Array, ppo_jax.Hyperparams, jax.Array]:
+    """Stacked keys, `Hyperparams` and starting betas, setting-major: lane = s * seeds + k.
+
+    Every setting uses the same key for the same seed (common random numbers).
+    """
+    lanes = [(TABLE1_SETTINGS[name], seed) for name in settings for seed in seeds]
+    keys = jnp.stack([jax.random.PRNGKey(seed) for _, seed in lanes])
+    base = jax.tree.map(lambda x: jnp.broadcast_to(x, (len(lanes),)), config.hyperparams())
+    hyper = base._replace(
+        clip_eps=jnp.asarray([s.clip_eps for s, _ in lanes], jnp.float32),
+        kl_target=jnp.asarray([s.kl_target for s, _ in lanes], jnp.float32))
+    kl_beta = jnp.asarray([s.kl_beta for s, _ in lanes], jnp.float32)
+    return keys, hyper, kl_beta
+
+
+def run_lanes(config: ppo_jax.PPOConfig, keys: jax.Array, hyper: Any = None,
+              kl_beta: Any = None) -> dict[str, Any]:
+    """Compiles and runs `jax.jit(jax.vmap(make_train(config)))` over the stacked lanes.
+
+    Returns:
+      Per-lane `[lanes, iterations]` numpy arrays of the episode sums and diagnostics, and
+      the compile and run seconds.
+    """
+    train = jax.jit(jax.vmap(ppo_jax.make_train(config)))
+    start = time.perf_counter()
+    compiled = train.lower(keys, hyper, kl_beta).compile()
+    compile_s = time.perf_counter() - start
+    start = time.perf_counter()
+    _, metrics = compiled(keys, hyper, kl_beta)
+    keep = ("episode_return_sum", "episodes", "kl_final", "kl_beta", "clip_fraction",
+            "nan_episodes")
+    out = {name: np.asarray(jax.device_get(metrics[name]), np.float64) for name in keep}
+    run_s = time.perf_counter() - start
+    return {**out, "compile_s": compile_s, "run_s": run_s}
+
+
+def random_policy_returns(config: ppo_jax.PPOConfig, key: jax.Array, num_episodes: int
+                          ) -> np.ndarray:
+    """Returns of `num_episodes` episodes of uniformly random actions in the action range."""
+    env = environments.make_env_from_config(config)
+    low, high = environments.action_range(env)
+    length = config.episode_length or environments.default_episode_length(env.unwrapped)
+
+    def run(key):
+        reset_key, act_key = jax.random.split(key)
+        state = jax.vmap(env.reset)(jax.random.split(reset_key, num_episodes))
+
+        def one_step(carry, step_key):
+            state, returns, finished = carry
+            action = jax.random.uniform(step_key, (num_episodes, env.action_size),
+                                        minval=low, maxval=high)
+            state = jax.vmap(env.step)(state, action)
+            ended = (state.done > 0) & ~finished
+            returns = jnp.where(ended, state.info["ended_return"], returns)
+            return (state, returns, finished | ended), None
+
+        carry = (state, jnp.zeros((num_episodes,)), jnp.zeros((num_episodes,), bool))
+        (_, returns, _), _ = jax.lax.scan(one_step, carry, jax.random.split(act_key, length))
+        return returns
+
+    return np.asarray(jax.jit(run)(key), np.float64)
+
+
+def device_name() -> str:
+    device = jax.devices()[0]
+    return f"{device.platform}: {device.device_kind}"
+
+
+def _slug(text: str) -> str:
+    return "".join(c if c.isalnum() or c in "._-" else "_" for c in text)
+
+
+class Cache:
+    """Per-task results as JSON files under `OUT/raw`, also read from `--resume` dirs."""
+
+    def __init__(self, out: pathlib.Path, resume: list[pathlib.Path], fresh: bool):
+        self.dir = out / "raw"
+        self.read_dirs = [self.dir] + [d / "raw" for d in resume]
+        self.fresh = fresh  # ignore what this process did not save itself
+        self.saved: set[str] = set()
+
+    def load(self, name: str, spec: dict[str, Any]) -> dict[str, Any] | None:
+        if self.fresh and name not in self.saved:
+            return None
+        for directory in self.read_dirs:
+            path = directory / f"{_slug(name)}.json"
+            if path.exists():
+                data = json.loads(path.read_text())
+                if data.get("spec") == spec:
+                    if directory != self.dir:
+                        self.save(name, data)
+                    return data
+        return None
+
+    def save(self, name: str, data: dict[str, Any]) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        (self.dir / f"{_slug(name)}.json").write_text(json.dumps(data, allow_nan=True))
+        self.saved.add(name)
+
+
+def _spec_dict(spec: RunSpec, **extra: Any) -> dict[str, Any]:
+    return json.loads(json.dumps({**spec._asdict(), "seeds": list(spec.seeds), **extra}))
+
+
+def lanes_result(spec: RunSpec, config: ppo_jax.PPOConfig, names: list[str],
+                 result: dict[str, Any], last_episodes: int, curve_points: int
+                 ) -> dict[str, Any]:
+    """Per-name seed scores, binned learning curves and diagnostics of a lanes run."""
+    scores: dict[str, list[float]] = {}
+    curves: dict[str, list[list[float | None]]] = {}
+    diagnostics: dict[str, dict[str, list[float]]] = {}
+    steps: list[int] = []
+    for index, name in enumerate(names):
+        seeds = range(index * len(spec.seeds), (index + 1) * len(spec.seeds))
+        scores[name] = [last_episodes_mean(result["episode_return_sum"][lane],
+                                           result["episodes"][lane], last_episodes)
+                        for lane in seeds]
+        curves[name] = []
+        for lane in seeds:
+            steps, curve = binned_curve(result["episode_return_sum"][lane],
+                                        result["episodes"][lane], config.batch_size,
+                                        curve_points)
+            curves[name].append(curve)
+        diagnostics[name] = {
+            "final_kl_beta": [float(result["kl_beta"][lane, -1]) for lane in seeds],
+            "mean_kl_final": [float(np.mean(result["kl_final"][lane])) for lane in seeds],
+            "mean_clip_fraction": [float(np.mean(result["clip_fraction"][lane]))
+                                   for lane in seeds],
+            "episodes": [float(np.sum(result["episodes"][lane])) for lane in seeds],
+            "nan_episodes": [float(np.sum(result["nan_episodes"][lane])) for lane in seeds],
+        }
+    env_steps = config.num_iterations * config.batch_size
+    lanes = len(names) * len(spec.seeds)
+    return {"scores": scores, "curve_steps": steps, "curves": curves,
+            "diagnostics": diagnostics, "compile_s": result["compile_s"],
+            "run_s": result["run_s"], "env_steps_per_run": env_steps,
+            "sps": lanes * env_steps / result["run_s"], "device": device_name()}
+
+
+# ----------------------------------------------------------------------------- jobs
+
+class Job(NamedTuple):
+    """One compiled program: a task's Table 1 lanes, one comparison algorithm, or the random
+    policy. Each is run once, saved under OUT/raw, and reused by every later call."""
+
+    kind: str                   # "table1", "compare" or "random"
+    task: str
+    algorithm: str | None = None
+
+    def __str__(self) -> str:
+        return ":".join(part for part in self if part)
+
+    @classmethod
+    def parse(cls, text: str) -> Job:
+        kind, task, *rest = text.split(":")
+        return cls(kind, task, rest[0] if rest else None)
+
+    @property
+    def cache_name(self) -> str:
+        return "__".join(part for part in self if part)
+
+
+def job_spec(args: argparse.Namespace, job: Job) -> dict[str, Any]:
+    """What the job's results depend on: cached results are reused only when it matches."""
+    spec = make_spec(args, job.task)
+    if job.kind == "random":
+        spec = spec._replace(num_envs=0, horizon=0, minibatch_size=0, steps=0, seeds=())
+        return _spec_dict(spec, episodes=args.random_episodes)
+    if job.kind == "table1":
+        return _spec_dict(spec, settings=args.settings)
+    return _spec_dict(spec, algorithm=job.algorithm)
+
+
+def estimate_seconds(args: argparse.Namespace, job: Job) -> float | None:
+    """A rough GPU wall time of a job (None off the measured Brax tasks).
+
+    Env stepping is taken as latency-bound below the 2112 envs of the measured rates (a
+    vmapped step of fewer envs takes as long), plus the sequential SGD steps and the
+    compile; the SGD-step and compile costs are assumptions, not measurements.
+    """
+    spec = make_spec(args, job.task)
+    rate = RAW_ENV_RATES.get(spec.task, {}).get(spec.backend or "generalized")
+    if rate is None:
+        return None
+    if job.kind == "random":
+        length = spec.episode_length or 1000
+        return length * RATE_REFERENCE_ENVS / rate + EST_RANDOM_COMPILE_S
+    if job.kind == "table1":
+        lanes, epochs, minibatches = len(args.settings) * len(spec.seeds), 10, None
+    else:
+        config = task_config(spec, **ALGORITHMS[job.algorithm])
+        lanes, epochs, minibatches = len(spec.seeds), config.num_epochs, config.num_minibatches
+    minibatches = minibatches or spec.horizon // spec.minibatch_size
+    iterations = max(1, math.ceil(spec.steps / spec.horizon))
+    batch_envs = max(lanes * spec.num_envs, RATE_REFERENCE_ENVS)
+    seconds = iterations * (spec.horizon // spec.num_envs) * batch_envs / rate
+    return seconds + iterations * epochs * minibatches * EST_SGD_STEP_S + EST_COMPILE_S
+
+
+def run_job(args: argparse.Namespace, job: Job) -> dict[str, Any]:
+    """Compiles and runs one job on this process's device; returns its results."""
+    spec = make_spec(args, job.task)
+    start = time.perf_counter()
+    if job.kind == "random":
+        returns = random_policy_returns(task_config(spec), jax.random.PRNGKey(12345),
+                                        args.random_episodes)
+        data = {"score": float(np.mean(returns)), "returns": returns.tolist()}
+    elif job.kind == "table1":
+        config = task_config(spec)
+        keys, hyper, kl_beta = lane_inputs(config, args.settings, spec.seeds)
+        result = run_lanes(config, keys, hyper, kl_beta)
+        data = lanes_result(spec, config, args.settings, result, args.last_episodes,
+                            args.curve_points)
+    else:
+        config = task_config(spec, **ALGORITHMS[job.algorithm])
+        keys = jnp.stack([jax.random.PRNGKey(seed) for seed in spec.seeds])
+        result = run_lanes(config, keys)
+        data = lanes_result(spec, config, [job.algorithm], result, args.last_episodes,
+                            args.curve_points)
+    return {"spec": job_spec(args, job), **data, "wall_s": time.perf_counter() - start,
+            "device": device_name()}
+
+
+def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
+             deadline: float | None) -> list[Job]:
+    """Runs the jobs not cached yet, in order; returns those left out by the time budget."""
+    skipped = []
+    for job in jobs:
+        if cache.load(job.cache_name, job_spec(args, job)) is not None:
+            continue
+        estimate = estimate_seconds(args, job)
+        if deadline is not None and time.time() + (estimate or 0.0) > deadline:
+            print(f"[{job}] skipped: the estimated {_fmt(estimate, 0)} s would pass "
+                  "--time-budget", flush=True)
+            skipped.append(job)
+            continue
+        note = f" (estimate on an H100: {estimate:.0f} s)" if estimate else ""
+        print(f"[{job}] running{note} ...", flush=True)
+        data = run_job(args, job)
+        cache.save(job.cache_name, data)
+        timing = (f"compile {data['compile_s']:.1f} s, run {data['run_s']:.1f} s, "
+                  f"{data['sps'] / 1e3:.0f}k env steps/s" if "sps" in data
+                  else f"score {data['score']:.1f}")
+        print(f"[{job}] done in {data['wall_s']:.1f} s: {timing}", flush=True)
+    return skipped
+
+
+def planned_jobs(args: argparse.Namespace, cache: Cache) -> list[Job]:
+    """Every job the experiments need: Table 1 and random per task, then the comparison's
+    algorithms (PPO left out where Table 1's clip_0.2 lanes serve)."""
+    jobs: list[Job] = []
+    table1 = args.experiment in ("table1", "both")
+    compare = args.experiment in ("compare", "both")
+    for task in args.tasks:  # a task's Table 1 is of use only with its random score
+        jobs += [Job("table1", task)] if table1 else []
+        jobs.append(Job("random", task))
+    if compare:
+        reuse = args.reuse_ppo and "clip_0.2" in args.settings
+        for task in args.tasks:
+            for algorithm in args.algorithms:
+                if algorithm == "ppo_clip" and reuse and (
+                        table1 or _ppo_from_table1(args, cache, task) is not None):
+                    continue
+                jobs.append(Job("compare", task, algorithm))
+    return jobs
+
+
+def assign_workers(args: argparse.Namespace, jobs: list[Job], workers: int
+                   ) -> list[list[Job]]:
+    """Longest-estimate-first onto the least-loaded worker (one GPU each)."""
+    loads = [0.0] * workers
+    queues: list[list[Job]] = [[] for _ in range(workers)]
+    by_length = sorted(jobs, key=lambda job: -(estimate_seconds(args, job) or 10.0))
+    for job in by_length:
+        worker = int(np.argmin(loads))
+        queues[worker].append(job)
+        loads[worker] += estimate_seconds(args, job) or 10.0
+    return [queue for queue in queues if queue]
+
+
+def run_workers(args: argparse.Namespace, cache: Cache, jobs: list[Job]) -> None:
+    """Runs the jobs in `--workers` child processes, child i on GPU i only."""
+    todo = [job for job in jobs if cache.load(job.cache_name, job_spec(args, job)) is None]
+    queues = assign_workers(args, todo, args.workers)
+    logs = args.out / "logs"
+    logs.mkdir(exist_ok=True)
+    children = []
+    for index, queue in enumerate(queues):
+        argv = [sys.executable, str(pathlib.Path(__file__).resolve()), *args.argv,
+                "--workers", "0", "--jobs", ",".join(map(str, queue))]
+        env = {**os.environ, "CUDA_VISIBLE_DEVICES": str(index)}
+        log = (logs / f"worker{index}.log").open("w")
+        print(f"worker {index}: {', '.join(map(str, queue))}", flush=True)
+        children.append((subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT),
+                         log))
+    for index, (child, log) in enumerate(children):
+        code = child.wait()
+        log.close()
+        print(f"worker {index} exited {code}; log {logs / f'worker{index}.log'}", flush=True)
+
+
+# ----------------------------------------------------------------------------- results
+
+def collect_table1(args: argparse.Namespace, cache: Cache) -> dict[str, dict[str, Any]]:
+    """Task -> its cached Table 1 results plus the random score (finished tasks only)."""
+    tasks = {}
+    for task in args.tasks:
+        data = cache.load(Job("table1", task).cache_name, job_spec(args, Job("table1", task)))
+        random = cache.load(Job("random", task).cache_name, job_spec(args, Job("random", task)))
+        if data is not None and random is not None:
+            tasks[task] = {**data, "random": random["score"], "random_wall_s": random["wall_s"]}
+    return tasks
+
+
+def collect_compare(args: argparse.Namespace, cache: Cache) -> dict[str, dict[str, Any]]:
+    """Task -> {"algorithms": algorithm -> cached results, "random": score}."""
+    tasks = {}
+    for task in args.tasks:
+        random = cache.load(Job("random", task).cache_name, job_spec(args, Job("random", task)))
+        algorithms = {}
+        for algorithm in args.algorithms:
+            job = Job("compare", task, algorithm)
+            data = cache.load(job.cache_name, job_spec(args, job))
+            if data is None and algorithm == "ppo_clip" and args.reuse_ppo:
+                data = _ppo_from_table1(args, cache, task)
+            if data is not None:
+                algorithms[algorithm] = data
+        if random is not None and len(algorithms) == len(args.algorithms):
+            tasks[task] = {"algorithms": algorithms, "random": random["score"]}
+    return tasks
+
+
+def _ppo_from_table1(args: argparse.Namespace, cache: Cache, task: str
+                     ) -> dict[str, Any] | None:
+    """Table 1's clip_0.2 lanes of `task`, as the comparison's PPO, when cached with the
+    same shapes (any settings list that holds clip_0.2)."""
+    spec = _spec_dict(make_spec(args, task))
+    for directory in cache.read_dirs:
+        path = directory / f"{_slug(Job('table1', task).cache_name)}.json"
+        if not path.exists():
+            continue
+        data = json.loads(path.read_text())
+        spec_without = {k: v for k, v in data.get("spec", {}).items() if k != "settings"}
+        if spec_without != spec or "clip_0.2" not in data.get("scores", {}):
+            continue
+        return {
+            "spec": {**spec, "algorithm": "ppo_clip"},
+            "source": "table1 clip_0.2 lanes (objective clip_kl, eps 0.2, beta 0, fixed)",
+            "scores": {"ppo_clip": data["scores"]["clip_0.2"]},
+            "curve_steps": data["curve_steps"],
+            "curves": {"ppo_clip": data["curves"]["clip_0.2"]},
+            "diagnostics": {"ppo_clip": data["diagnostics"]["clip_0.2"]},
+            "compile_s": 0.0, "run_s": 0.0, "wall_s": 0.0,
+            "env_steps_per_run": data["env_steps_per_run"], "sps": data["sps"],
+            "device": data["device"],
+        }
+    return None
+
+
+# ----------------------------------------------------------------------------- reports
+
+def _fmt(value: float | None, digits: int = 2) -> str:
+    if value is None or not math.isfinite(value):
+        return "n/a"
+    return f"{value:.{digits}f}"
+
+
+def _ranks(values: list[float]) -> np.ndarray:
+    order = np.argsort(-np.asarray(values), kind="stable")
+    ranks = np.empty(len(values))
+    ranks[order] = np.arange(1, len(values) + 1)
+    return ranks
+
+
+def table1_verdict(scores: dict[str, float], num_tasks: int, degenerate: list[str]
+                   ) -> dict[str, Any]:
+    """The paper's claims on Table 1, checked on our scores; plain sentences from numbers."""
+    names = list(scores)
+    ranks = dict(zip(names, _ranks([scores[n] for n in names]).astype(int).tolist(),
+                     strict=True))
+    lines, claims = [], {}
+    if "clip_0.2" in scores:
+        rank, near = ranks["clip_0.2"], max(1, round(3 * len(names) / 11))  # top 3 of 11
+        claims["clip_0.2_near_top"] = bool(rank <= near)
+        lines.append(f"{'Agree' if rank <= near else 'Disagree'}: clip eps 0.2 ranks {rank} "
+                     f"of {len(names)} (near the top: within {near}; paper: 1 of 11, score "
+                     f"0.82; ours {_fmt(scores['clip_0.2'])}).")
+    if "no_clip" in scores:
+        rank = ranks["no_clip"]
+        claims["no_clip_at_bottom"] = bool(rank == len(names))
+        lines.append(f"{'Agree' if rank == len(names) else 'Disagree'}: no clipping or "
+                     f"penalty ranks {rank} of {len(names)} (paper: last, -0.39; ours "
+                     f"{_fmt(scores['no_clip'])}"
+                     f"{', below the random policy' if scores['no_clip'] < 0 else ''}).")
+    best = max(names, key=scores.get)
+    lines.append(f"Our best setting is {best} ({_fmt(scores[best])}); the paper's is clip_0.2.")
+    shared = [n for n in names if n in PAPER_TABLE1]
+    if len(shared) >= 3:
+        ours = _ranks([scores[n] for n in shared])
+        paper = _ranks([PAPER_TABLE1[n] for n in shared])
+        rho = float(np.corrcoef(ours, paper)[0, 1])
+        claims["spearman_vs_paper"] = rho
+        lines.append(f"Rank correlation (Spearman) of our {len(shared)} settings with the "
+                     f"paper's: {rho:.2f}.")
+    if num_tasks < len(PAPER_TASKS):
+        lines.append(f"Partial: {num_tasks} of the paper's {len(PAPER_TASKS)} tasks.")
+    if degenerate:
+        lines.append("Caution: on " + ", ".join(degenerate) + " no setting beat the random "
+                     "policy, so the normalisation there flips sign (scores above 1 are "
+                     "worse runs).")
+    return {"ranks": ranks, "claims": claims, "text": lines}
+
+
+def write_table1(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
+                 out: pathlib.Path, process_start: float) -> dict[str, Any] | None:
+    """Writes table1.json, table1.md and table1_curves.json from the finished tasks."""
+    if not tasks:
+        print("[table1] no task finished: nothing to write")
+        return None
+    per_task = {t: d["scores"] for t, d in tasks.items()}
+    random_scores = {t: d["random"] for t, d in tasks.items()}
+    scores, normalized = normalized_scores(per_task, random_scores)
+    devices = sorted({d["device"] for d in tasks.values()})
+    task_info = {t: {"backend": d["spec"]["backend"], "episode_length": d["spec"]["episode_length"],
+                     "wall_s": d["wall_s"] + d["random_wall_s"], "compile_s": d["compile_s"],
+                     "run_s": d["run_s"], "random_wall_s": d["random_wall_s"],
+                     "sps": d["sps"], "env_steps_per_run": d["env_steps_per_run"],
+                     "runs": len(d["spec"]["settings"]) * len(d["spec"]["seeds"]),
+                     "device": d["device"]} for t, d in tasks.items()}
+    degenerate = degenerate_tasks(per_task, random_scores)
+    verdict = table1_verdict(scores, len(tasks), degenerate)
+    any_task = next(iter(tasks.values()))
+    result = {
+        "scores": scores,
+        "paper_scores": {n: PAPER_TABLE1[n] for n in scores},
+        "per_task": per_task,
+        "normalized_per_task": normalized,
+        "random_scores": random_scores,
+        "wall_s": float(sum(info["wall_s"] for info in task_info.values())),
+        "device": ", ".join(devices),
+        "tasks": task_info,
+        "steps": any_task["env_steps_per_run"],
+        "seeds": any_task["spec"]["seeds"],
+        "settings": {n: {"clip_eps": None if math.isinf(TABLE1_SETTINGS[n].clip_eps)
+                         else TABLE1_SETTINGS[n].clip_eps,
+                         "kl_beta_start": TABLE1_SETTINGS[n].kl_beta,
+                         "adaptive_kl_target": TABLE1_SETTINGS[n].kl_target or None}
+                     for n in scores},
+        "config": task_config(make_spec(args, next(iter(tasks)))).to_dict(),  # env varies
+        "diagnostics": {t: d["diagnostics"] for t, d in tasks.items()},
+        "verdict": verdict,
+        "missing_tasks": [t for t in args.tasks if t not in tasks],
+        "degenerate_tasks": degenerate,
+        "process_wall_s": time.perf_counter() - process_start,
+        "toy": args.toy,
+        "definitions": {
+            "score": f"mean return of the last {args.last_episodes} finished episodes (whole "
+                     "iterations from the end until they hold at least that many)",
+            "random": f"uniform random actions in the action range, {args.random_episodes} "
+                      "episodes",
+            "normalized": "per task (score - random) / (best setting's mean - random); "
+                          "averaged over every task and seed",
+            "wall_s": "sum over tasks of compile + run + random-policy seconds",
+        },
+        "caveat": CAVEAT,
+    }
+    (out / "table1.json").write_text(json.dumps(result, indent=1, allow_nan=True))
+    curves = {t: {"steps": d["curve_steps"], "curves": d["curves"]} for t, d in tasks.items()}
+    (out / "table1_curves.json").write_text(json.dumps(curves, allow_nan=True))
+    (out / "table1.md").write_text(_table1_markdown(result))
+    return result
+
+
+def _short(task: str) -> str:
+    return task.removeprefix("brax/")
+
+
+def _table1_markdown(result: dict[str, Any]) -> str:
+    tasks = list(result["per_task"])
+    lines = ["# Table 1: surrogate objectives (Schulman et al. 2017) on Brax tasks", ""]
+    if result["toy"]:
+        lines += ["**Toy run** (CPU test size): the numbers say nothing about the paper.", ""]
+    lines += [f"{len(tasks)} tasks x {len(result['seeds'])} seeds, "
+              f"{result['steps']:,} env steps a run; device {result['device']}; "
+              f"wall time {result['wall_s']:.0f} s (compile + run + random policy, summed "
+              "over tasks). " + CAVEAT, "",
+              "## Average normalised score (random = 0, best setting = 1)", "",
+              "| setting | ours | paper | our rank |", "|---|---|---|---|"]
+    for name, score in result["scores"].items():
+        lines.append(f"| {name} | {_fmt(score)} | {_fmt(PAPER_TABLE1.get(name))} | "
+                     f"{result['verdict']['ranks'][name]} |")
+    lines += ["", "## Agreement with the paper", ""]
+    lines += [f"- {line}" for line in result["verdict"]["text"]]
+    lines += ["", "## Raw scores per task (mean over seeds [min, max])", "",
+              "| setting | " + " | ".join(_short(t) for t in tasks) + " |",
+              "|---|" + "---|" * len(tasks)]
+    for name in result["scores"]:
+        cells = []
+        for task in tasks:
+            seeds = result["per_task"][task][name]
+            cells.append(f"{np.mean(seeds):.1f} [{np.min(seeds):.1f}, {np.max(seeds):.1f}]")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines.append("| random policy | " + " | ".join(
+        f"{result['random_scores'][t]:.1f}" for t in tasks) + " |")
+    lines += ["", "## Per task", "",
+              "| task | backend | episode length | runs | compile s | run s | env steps/s "
+              "(all lanes) | device |", "|---|---|---|---|---|---|---|---|"]
+    for task, info in result["tasks"].items():
+        lines.append(f"| {_short(task)} | {info['backend'] or 'own'} | "
+                     f"{info['episode_length'] or 'own'} | {info['runs']} | "
+                     f"{info['compile_s']:.1f} | {info['run_s']:.1f} | {info['sps']:,.0f} | "
+                     f"{info['device']} |")
+    if result["missing_tasks"]:
+        lines += ["", f"Missing tasks: {', '.join(result['missing_tasks'])}."]
+    lines += ["", "Scores: " + result["definitions"]["score"] + ". Random: "
+              + result["definitions"]["random"] + ".", ""]
+    return "\n".join(lines)
+
+
+def write_compare(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
+                  out: pathlib.Path, process_start: float) -> dict[str, Any] | None:
+    """Writes compare.json, compare.md, compare_curves.json and figure3.png."""
+    if not tasks:
+        print("[compare] no task finished: nothing to write")
+        return None
+    algorithms = list(args.algorithms)
+    per_task = {t: {a: d["algorithms"][a]["scores"][a] for a in algorithms}
+                for t, d in tasks.items()}
+    random_scores = {t: d["random"] for t, d in tasks.items()}
+    _, normalized = normalized_scores(per_task, random_scores)
+    means = {t: {a: float(np.mean(s)) for a, s in v.items()} for t, v in per_task.items()}
+    wins = {}
+    for other in algorithms:
+        if other != "ppo_clip" and "ppo_clip" in algorithms:
+            wins[other] = {t: bool(m["ppo_clip"] > m[other]) for t, m in means.items()}
+    lines = []
+    for other, by_task in wins.items():
+        count = sum(by_task.values())
+        target = " (target: at least 6 of 7)" if other == "vanilla_pg" else ""
+        lines.append(f"PPO clip beats {other} on {count} of {len(by_task)} tasks{target}: "
+                     + ", ".join(f"{_short(t)} {'yes' if w else 'no'}"
+                                 for t, w in by_task.items()) + ".")
+    if "vanilla_pg" in wins:
+        count = sum(wins["vanilla_pg"].values())
+        agree = count >= 6 if len(tasks) == len(PAPER_TASKS) else None
+        lines.append({True: "Agree with the paper: PPO beats vanilla PG on nearly every task.",
+                      False: "Disagree with the paper: PPO does not beat vanilla PG on at "
+                             "least 6 of the 7 tasks.",
+                      None: f"Partial: {len(tasks)} of the paper's 7 tasks."}[agree])
+    devices = sorted({a["device"] for d in tasks.values() for a in d["algorithms"].values()})
+    spec = make_spec(args, next(iter(tasks)))
+    result = {
+        "algorithms": {a: {"changes": ALGORITHMS[a], "note": ALGORITHM_NOTES[a],
+                           "config": task_config(spec, **ALGORITHMS[a]).to_dict()}
+                       for a in algorithms},
+        "per_task": per_task,
+        "mean_per_task": means,
+        "normalized_per_task": normalized,
+        "random_scores": random_scores,
+        "ppo_beats": wins,
+        "verdict": {"text": lines},
+        "ppo_source": {t: d["algorithms"].get("ppo_clip", {}).get("source", "own run")
+                       for t, d in tasks.items()},
+        "wall_s": float(sum(a["wall_s"] for d in tasks.values()
+                            for name, a in d["algorithms"].items()
+                            if "source" not in a)),
+        "device": ", ".join(devices),
+        "missing": [t for t in args.tasks if t not in tasks],
+        "process_wall_s": time.perf_counter() - process_start,
+        "toy": args.toy,
+        "caveat": CAVEAT,
+    }
+    (out / "compare.json").write_text(json.dumps(result, indent=1, allow_nan=True))
+    curves = {t: {a: {"steps": d["algorithms"][a]["curve_steps"],
+                      "curves": d["algorithms"][a]["curves"][a]} for a in algorithms}
+              for t, d in tasks.items()}
+    (out / "compare_curves.json").write_text(json.dumps(curves, allow_nan=True))
+    (out / "compare.md").write_text(_compare_markdown(result))
+    plot_figure3(curves, random_scores, out / "figure3.png")
+    return result
+
+
+def _compare_markdown(result: dict[str, Any]) -> str:
+    algorithms = list(result["algorithms"])
+    lines = ["# Comparison with other algorithms (Figure 3) on Brax tasks", ""]
+    if result["toy"]:
+        lines += ["**Toy run** (CPU test size): the numbers say nothing about the paper.", ""]
+    lines += [CAVEAT, ""]
+    lines += [f"- {a}: {result['algorithms'][a]['note']}" for a in algorithms]
+    lines += ["", "Score: mean return of the last 100 episodes; mean over seeds [min, max].",
+              "", "| task | " + " | ".join(algorithms) + " | random |",
+              "|---|" + "---|" * (len(algorithms) + 1)]
+    for task, by_algorithm in result["per_task"].items():
+        cells = [f"{np.mean(s):.1f} [{np.min(s):.1f}, {np.max(s):.1f}]"
+                 for s in by_algorithm.values()]
+        lines.append(f"| {_short(task)} | " + " | ".join(cells)
+                     + f" | {result['random_scores'][task]:.1f} |")
+    lines += ["", "## Agreement with the paper", ""]
+    lines += [f"- {line}" for line in result["verdict"]["text"]]
+    lines += ["", f"Device {result['device']}; wall time {result['wall_s']:.0f} s of own runs "
+              "(PPO reused from Table 1 where marked in compare.json).", "",
+              "![Figure 3](figure3.png)", ""]
+    return "\n".join(lines)
+
+
+def plot_figure3(curves: dict[str, dict[str, Any]], random_scores: dict[str, float],
+                 path: pathlib.Path) -> None:
+    """One panel per task: return against env steps, mean and min/max over seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(curves)
+    columns = min(4, len(tasks))
+    rows = math.ceil(len(tasks) / columns)
+    figure, axes = plt.subplots(rows, columns, figsize=(4 * columns, 3.2 * rows), squeeze=False)
+    for axis, task in zip(axes.flat, tasks, strict=False):  # spare axes stay empty
+        for algorithm, curve in curves[task].items():
+            steps = np.asarray(curve["steps"])
+            values = np.array([[np.nan if v is None else v for v in seed]
+                               for seed in curve["curves"]], np.float64)
+            some = ~np.all(np.isnan(values), axis=0)  # windows where a seed's episode ended
+            steps, values = steps[some], values[:, some]
+            mean = np.nanmean(values, axis=0)
+            low, high = np.nanmin(values, axis=0), np.nanmax(values, axis=0)
+            (line,) = axis.plot(steps, mean, label=algorithm)
+            axis.fill_between(steps, low, high, color=line.get_color(), alpha=0.2)
+        axis.axhline(random_scores[task], color="gray", linestyle=":", label="random")
+        axis.set_title(_short(task))
+        axis.set_xlabel("env steps")
+        axis.set_ylabel("episode return")
+    for axis in list(axes.flat)[len(tasks):]:
+        axis.axis("off")
+    axes.flat[0].legend(fontsize="small")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+# ----------------------------------------------------------------------------- command line
+
+def _mapping(text: str, value_type: type) -> dict[str, Any]:
+    pairs = [item.split("=", 1) for item in text.split(",") if item]
+    if any(len(pair) != 2 for pair in pairs):
+        raise argparse.ArgumentTypeError(f"expected task=value[,task=value...], got {text!r}")
+    return {task: value_type(value) for task, value in pairs}
+
+
+def _list(text: str) -> list[str]:
+    return [item for item in text.split(",") if item]
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--experiment", choices=("table1", "compare", "both"), default="both")
+    parser.add_argument("--tasks", type=_list, help="comma-separated env names "
+                        "(default: the paper's 7 Brax tasks; --toy: pendulum,point_reach)")
+    parser.add_argument("--settings", type=_list, help="Table 1 settings (default all 11; "
+                        f"--toy: {','.join(TOY_SETTINGS)}); choices: "
+                        + ", ".join(TABLE1_SETTINGS))
+    parser.add_argument("--algorithms", type=_list, default=list(ALGORITHMS),
+                        help="comparison algorithms: " + ", ".join(ALGORITHMS))
+    parser.add_argument("--seeds", type=int, help="seeds per setting (default 3; --toy 2)")
+    parser.add_argument("--steps", type=int, help="env steps per run (default 1M; --toy 4096)")
+    parser.add_argument("--num-envs", type=int, help="actors N; each runs horizon/N steps "
+                        "per iteration (default 64; --toy 8)")
+    parser.add_argument("--horizon", type=int, help="transitions per iteration, N*T "
+                        "(default 2048 as in the paper; --toy 256)")
+    parser.add_argument("--minibatch-size", type=int, default=64)
+    parser.add_argument("--backend-for", type=lambda s: _mapping(s, str), default={},
+                        help="task=backend overrides of the per-task physics backend; "
+                        "defaults: " + ", ".join(f"{_short(t)}={b}"
+                                                 for t, b in DEFAULT_BACKENDS.items()))
+    parser.add_argument("--episode-length-for", type=lambda s: _mapping(s, int), default={},
+                        help="task=steps overrides of the time limit (default Gym v1's: "
+                        "1000, reacher 50; our own envs keep their own)")
+    parser.add_argument("--random-episodes", type=int, help="episodes of the random policy "
+                        "(default 100; --toy 16)")
+    parser.add_argument("--last-episodes", type=int, default=100,
+                        help="a run's score averages its last this many episodes")
+    parser.add_argument("--curve-points", type=int, default=50,
+                        help="points per learning curve")
+    parser.add_argument("--toy", action="store_true", help="CPU test size: 2 of our tasks, "
+                        "2 settings, 2 seeds, 4096 steps")
+    parser.add_argument("--out", type=pathlib.Path, help="output folder (default results; "
+                        "--toy: a folder under the system's temp dir)")
+    parser.add_argument("--resume", type=pathlib.Path, action="append", default=[],
+                        help="also reuse finished tasks found in DIR/raw (repeatable)")
+    parser.add_argument("--fresh", action="store_true", help="ignore cached task results")
+    parser.add_argument("--no-reuse-ppo", dest="reuse_ppo", action="store_false",
+                        help="run the comparison's PPO instead of taking Table 1's clip_0.2")
+    parser.add_argument("--time-budget", type=float, help="seconds: start no task program "
+                        "whose estimate would end past it (rerun to continue)")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="print the plan and the GPU time estimate, run nothing")
+    parser.add_argument("--workers", type=int, default=1, help="run the jobs in this many "
+                        "child processes, child i on GPU i (CUDA_VISIBLE_DEVICES=i), longest "
+                        "estimate first, then write the tables here")
+    parser.add_argument("--report-only", action="store_true", help="run nothing: write the "
+                        "tables from the finished jobs in OUT/raw (and --resume dirs)")
+    parser.add_argument("--jobs", type=_list, help=argparse.SUPPRESS)  # a worker's queue
+    args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
+
+    toy = args.toy
+    defaults = dict(tasks=list(TOY_TASKS if toy else PAPER_TASKS),
+                    settings=list(TOY_SETTINGS if toy else TABLE1_SETTINGS),
+                    seeds=2 if toy else 3, steps=4096 if toy else 1_000_000,
+                    num_envs=8 if toy else 64, horizon=256 if toy else 2048,
+                    random_episodes=16 if toy else 100,
+                    out=pathlib.Path(tempfile.gettempdir()) / "reproduce_paper_toy" if toy
+                    else pathlib.Path("results"))
+    for name, value in defaults.items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+    unknown = [s for s in args.settings if s not in TABLE1_SETTINGS]
+    if unknown:
+        parser.error(f"--settings: unknown {', '.join(unknown)}; choose from "
+                     + ", ".join(TABLE1_SETTINGS))
+    unknown = [a for a in args.algorithms if a not in ALGORITHMS]
+    if unknown:
+        parser.error(f"--algorithms: unknown {', '.join(unknown)}; choose from "
+                     + ", ".join(ALGORITHMS))
+    if args.horizon % args.num_envs or args.horizon % args.minibatch_size:
+        parser.error(f"--horizon {args.horizon} must divide by --num-envs {args.num_envs} "
+                     f"and --minibatch-size {args.minibatch_size}")
+    for name in ("seeds", "steps", "num_envs", "random_episodes", "last_episodes",
+                 "curve_points"):
+        if getattr(args, name) <= 0:
+            parser.error(f"--{name.replace('_', '-')}: must be positive")
+    return args
+
+
+def make_spec(args: argparse.Namespace, task: str) -> RunSpec:
+    brax = task.startswith(environments.BRAX_PREFIX)
+    backend = args.backend_for.get(task, DEFAULT_BACKENDS.get(task))
+    length = args.episode_length_for.get(
+        task, DEFAULT_EPISODE_LENGTHS.get(task, environments.BRAX_DEFAULT_EPISODE_LENGTH)
+        if brax else None)
+    return RunSpec(task, backend, length, args.num_envs, args.horizon, args.minibatch_size,
+                   args.steps, tuple(range(args.seeds)))
+
+
+def print_estimate(args: argparse.Namespace, jobs: list[Job]) -> float:
+    """Prints each job's estimated GPU seconds (and the per-worker plan); returns the total."""
+    print(f"{'job':<50} {'backend':<12} {'lanes':>5} {'est. s':>8}")
+    total = 0.0
+    for job in jobs:
+        seconds = estimate_seconds(args, job)
+        total += seconds or 0.0
+        lanes = {"table1": len(args.settings) * args.seeds, "random": args.random_episodes
+                 }.get(job.kind, args.seeds)
+        print(f"{str(job):<50} {make_spec(args, job.task).backend or 'own':<12} {lanes:>5} "
+              f"{_fmt(seconds, 0):>8}")
+    print(f"{'total on one GPU':<69} {total:>8.0f}  (~{total / 60:.1f} min)")
+    if args.workers > 1:
+        queues = assign_workers(args, jobs, args.workers)
+        longest = max(sum(estimate_seconds(args, j) or 10.0 for j in q) for q in queues)
+        for index, queue in enumerate(queues):
+            print(f"  worker {index}: {', '.join(map(str, queue))}")
+        print(f"{f'longest of {len(queues)} workers (one GPU each)':<69} {longest:>8.0f}  "
+              f"(~{longest / 60:.1f} min)")
+    print(f"(env rates of issue 4 at 2112 envs; assumed: SGD step {EST_SGD_STEP_S * 1e3:.2f} ms,"
+          f" compile {EST_COMPILE_S:.0f} s)")
+    return total
+
+
+def print_summary(table1: dict[str, Any] | None, compare: dict[str, Any] | None) -> None:
+    if table1 is not None:
+        print("\nTable 1 (normalised score: ours | paper)")
+        for name, score in table1["scores"].items():
+            print(f"  {name:<20} {_fmt(score):>6} | {_fmt(PAPER_TABLE1[name])}")
+        for task, info in table1["tasks"].items():
+            print(f"  {task:<31} {info['backend'] or 'own':<12} wall {info['wall_s']:6.1f} s "
+                  f"(compile {info['compile_s']:.1f}, run {info['run_s']:.1f}) "
+                  f"{info['device']}")
+        print(f"  total wall {table1['wall_s']:.0f} s (sum over tasks) on {table1['device']}")
+        print("  " + "\n  ".join(table1["verdict"]["text"]))
+    if compare is not None:
+        print("\nComparison (mean score over seeds)")
+        for task, means in compare["mean_per_task"].items():
+            print(f"  {task:<31} " + "  ".join(f"{a} {v:9.1f}" for a, v in means.items()))
+        print("  " + "\n  ".join(compare["verdict"]["text"]))
+
+
+def main(argv: list[str] | None = None) -> int:
+    process_start = time.perf_counter()
+    args = parse_args(argv)
+    cache = Cache(args.out, args.resume, args.fresh)
+    deadline = None if args.time_budget is None else time.time() + args.time_budget
+    if args.jobs:  # a worker of --workers: run the given jobs, write no report
+        print(f"device {device_name()}", flush=True)
+        run_jobs(args, cache, [Job.parse(job) for job in args.jobs], deadline)
+        return 0
+    jobs = planned_jobs(args, cache)
+    if args.dry_run:
+        print_estimate(args, jobs)
+        return 0
+    args.out.mkdir(parents=True, exist_ok=True)
+    skipped: list[Job] = []
+    if args.workers > 1 and not args.report_only:
+        jax.config.update("jax_platforms", "cpu")  # this process only reads the results
+        run_workers(args, cache, jobs)
+    elif not args.report_only:
+        print(f"device {device_name()}; out {args.out}", flush=True)
+        skipped = run_jobs(args, cache, jobs, deadline)
+    cache.fresh = False  # the tables use every finished job
+    table1 = compare = None
+    if args.experiment in ("table1", "both"):
+        table1 = write_table1(args, collect_table1(args, cache), args.out, process_start)
+    if args.experiment in ("compare", "both"):
+        compare = write_compare(args, collect_compare(args, cache), args.out, process_start)
+    print_summary(table1, compare)
+    missing = [job for job in jobs if cache.load(job.cache_name, job_spec(args, job)) is None]
+    if skipped or missing:
+        print(f"\nNot finished: {', '.join(map(str, missing or skipped))}; rerun the same "
+              "command (with --resume DIR for results fetched into DIR) to continue.")
+    print(f"\nprocess wall {time.perf_counter() - process_start:.0f} s; outputs in {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

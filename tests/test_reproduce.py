@@ -1,0 +1,319 @@
+"""The paper reproduction: the general "clip_kl" objective, the sweep's lanes, the scoring, and
+toy-size runs of both experiments of scripts/reproduce_paper.py."""
+
+import importlib.util
+import json
+import math
+import os
+import pathlib
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ppo_jax
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "scripts" / "reproduce_paper.py"
+
+
+def _load_script():
+    spec = importlib.util.spec_from_file_location("reproduce_paper", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+repro = _load_script()
+
+# ---------------------------------------------------------------------------------------
+# "clip_kl" is cpi, clip and kl in its special cases: loss values and gradients.
+
+RNG = np.random.default_rng(0)
+OLD_LOG_PROB = jnp.asarray(RNG.normal(size=32) - 1.0, jnp.float32)
+LOG_PROB = OLD_LOG_PROB + jnp.asarray(RNG.normal(size=32) * 0.4, jnp.float32)  # r in ~[0.3, 3]
+ADVANTAGES = jnp.asarray(RNG.normal(size=32), jnp.float32)
+KL = jnp.asarray(RNG.random(32) * 0.2, jnp.float32)
+
+
+def _loss_and_grad(objective, clip_eps, beta):
+    def loss(log_prob, clip_eps, beta):
+        return ppo_jax.policy_loss(log_prob, OLD_LOG_PROB, ADVANTAGES, objective=objective,
+                                   clip_eps=clip_eps, kl=KL, beta=beta)
+
+    # Jitted with clip_eps and beta as traced arguments, as in the vmapped sweep.
+    value, grad = jax.jit(jax.value_and_grad(loss))(LOG_PROB, jnp.float32(clip_eps),
+                                                    jnp.float32(beta))
+    return float(value), np.asarray(grad)
+
+
+@pytest.mark.parametrize("special,clip_eps,beta", [
+    ("cpi", math.inf, 0.0),
+    ("cpi", 1e6, 0.0),
+    ("clip", 0.1, 0.0),
+    ("clip", 0.2, 0.0),
+    ("kl", math.inf, 0.3),
+    ("kl", math.inf, 3.0),
+])
+def test_clip_kl_equals_its_special_cases(special, clip_eps, beta):
+    value, grad = _loss_and_grad("clip_kl", clip_eps, beta)
+    expected_value, expected_grad = _loss_and_grad(special, clip_eps, beta)
+    assert np.isfinite(value) and np.all(np.isfinite(grad))
+    assert value == pytest.approx(expected_value, rel=1e-6, abs=1e-7)
+    np.testing.assert_allclose(grad, expected_grad, rtol=1e-6, atol=1e-8)
+
+
+def test_clip_kl_clips_and_penalises_at_once():
+    value, _ = _loss_and_grad("clip_kl", 0.2, 2.0)
+    clip_value, _ = _loss_and_grad("clip", 0.2, 0.0)
+    assert value == pytest.approx(clip_value + 2.0 * float(jnp.mean(KL)), abs=1e-6)
+
+
+def test_config_accepts_clip_kl():
+    assert "clip_kl" in ppo_jax.config.OBJECTIVES
+    config = ppo_jax.make_config("paper_brax", env="pendulum", episode_length=None)
+    assert config.objective == "clip_kl" and config.kl_beta == 0.0
+    assert config.batch_size == 2048 and config.minibatch_size == 64
+
+
+# ---------------------------------------------------------------------------------------
+# The traced adaptive switch, and per-lane starting betas, in one vmapped program.
+
+TINY = dict(env="pendulum", episode_length=10, num_envs=4, unroll_length=16,
+            num_minibatches=2, num_epochs=2, policy_hidden=(8, 8), value_hidden=(8, 8),
+            learning_rate=3e-3, objective="clip_kl", clip_eps=0.2, kl_beta=0.0)
+
+
+def _random_batch(seed, steps=16, envs=4):
+    rng = np.random.default_rng(seed)
+    batch = ppo_jax.Transition(
+        obs=rng.normal(size=(steps, envs, 3)),
+        raw_actions=rng.normal(size=(steps, envs, 1)),
+        log_probs=rng.normal(size=(steps, envs)) * 0.3 - 1.0,
+        rewards=rng.normal(size=(steps, envs)),
+        terminations=rng.random((steps, envs)) < 0.1,
+        truncations=rng.random((steps, envs)) < 0.1,
+        next_obs=rng.normal(size=(steps, envs, 3)),
+    )
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), batch)
+
+
+def _rule(beta, kl, target):
+    if kl < target / 1.5:
+        return beta / 2
+    if kl > target * 1.5:
+        return beta * 2
+    return beta
+
+
+def test_traced_switch_adapts_only_lanes_with_a_positive_kl_target():
+    config = ppo_jax.PPOConfig(**TINY)
+    state = ppo_jax.init(config, jax.random.PRNGKey(0))
+    batch = _random_batch(1)
+    targets = jnp.asarray([0.0, 1e-9, 1e3, 0.0], jnp.float32)
+    start_betas = jnp.asarray([1.0, 1.0, 1.0, 3.0], jnp.float32)
+    lanes = jax.tree.map(lambda x: jnp.broadcast_to(x, (4,)), state.hyper)
+    lanes = lanes._replace(kl_target=targets, clip_eps=jnp.full((4,), jnp.inf))
+
+    def update(hyper, beta):
+        new_state, metrics = ppo_jax.ppo_update_fn(state.replace(hyper=hyper, kl_beta=beta),
+                                                   batch, config)
+        return new_state.kl_beta, metrics["kl_final"]
+
+    betas, kls = jax.jit(jax.vmap(update))(lanes, start_betas)
+    betas, kls = np.asarray(betas), np.asarray(kls)
+    assert np.all(kls > 0)
+    assert betas[0] == 1.0 and betas[3] == 3.0  # kl_target 0: beta stays fixed
+    assert betas[1] == pytest.approx(_rule(1.0, kls[1], 1e-9)) == 2.0
+    assert betas[2] == pytest.approx(_rule(1.0, kls[2], 1e3)) == 0.5
+
+
+def test_static_objectives_ignore_a_traced_kl_target():
+    config = ppo_jax.PPOConfig(**{**TINY, "objective": "clip", "kl_beta": 1.0})
+    state = ppo_jax.init(config, jax.random.PRNGKey(0))
+    hyper = state.hyper._replace(kl_target=jnp.float32(1e-9))
+    new_state, _ = ppo_jax.ppo_update(state.replace(hyper=hyper), _random_batch(1), config)
+    assert float(new_state.kl_beta) == 1.0
+
+
+def test_sweep_lanes_start_from_their_own_beta():
+    names = ["fixed_kl_3", "adaptive_kl_0.003", "no_clip"]
+    config = ppo_jax.PPOConfig(**{**TINY, "total_steps": 64})  # one iteration
+    keys, hyper, kl_beta = repro.lane_inputs(config, names, (0,))
+    assert np.asarray(hyper.clip_eps).tolist() == [math.inf, math.inf, math.inf]
+    assert np.asarray(hyper.kl_target).tolist() == pytest.approx([0.0, 0.003, 0.0])
+    assert np.asarray(kl_beta).tolist() == [3.0, 1.0, 0.0]
+    _, metrics = jax.jit(jax.vmap(ppo_jax.make_train(config)))(keys, hyper, kl_beta)
+    betas = np.asarray(metrics["kl_beta"])[:, 0]
+    assert betas[0] == 3.0 and betas[2] == 0.0
+    assert betas[1] in (0.5, 1.0, 2.0)
+
+
+# ---------------------------------------------------------------------------------------
+# Scoring: the last episodes from per-iteration sums, and the normalisation.
+
+def test_last_episodes_mean_accumulates_whole_iterations_from_the_end():
+    sums = np.array([10.0, 0.0, 30.0, 40.0])
+    counts = np.array([1.0, 0.0, 3.0, 2.0])  # mean returns 10, -, 10, 20
+    assert repro.last_episodes_mean(sums, counts, 2) == pytest.approx(20.0)
+    assert repro.last_episodes_mean(sums, counts, 3) == pytest.approx(70.0 / 5.0)
+    assert repro.last_episodes_mean(sums, counts, 100) == pytest.approx(80.0 / 6.0)
+    assert math.isnan(repro.last_episodes_mean(np.zeros(3), np.zeros(3), 100))
+
+
+def test_normalize_maps_random_to_zero_and_best_to_one():
+    assert repro.normalize(-50.0, -50.0, 150.0) == 0.0
+    assert repro.normalize(150.0, -50.0, 150.0) == 1.0
+    assert repro.normalize(50.0, -50.0, 150.0) == 0.5
+    assert repro.normalize(-150.0, -50.0, 150.0) == -0.5
+
+
+def test_normalized_scores_on_a_hand_made_table():
+    per_task = {
+        "a": {"x": [100.0, 120.0], "y": [10.0, 30.0]},   # best: x (mean 110)
+        "b": {"x": [-5.0, -5.0], "y": [0.0, 2.0]},       # best: y (mean 1)
+    }
+    random_scores = {"a": 10.0, "b": -5.0}
+    scores, normalized = repro.normalized_scores(per_task, random_scores)
+    assert normalized["a"]["x"] == pytest.approx([0.9, 1.1])
+    assert normalized["a"]["y"] == pytest.approx([0.0, 0.2])
+    assert normalized["b"]["x"] == pytest.approx([0.0, 0.0])
+    assert normalized["b"]["y"] == pytest.approx([5 / 6, 7 / 6])
+    assert scores == pytest.approx({"x": 0.5, "y": (0.2 + 2.0) / 4})
+    # The best setting averages to 1 and the random policy maps to 0 on every task.
+    for task, settings in per_task.items():
+        best = max(settings, key=lambda name: np.mean(settings[name]))
+        assert np.mean(normalized[task][best]) == pytest.approx(1.0)
+        assert repro.normalize(random_scores[task], random_scores[task],
+                               np.mean(settings[best])) == 0.0
+    assert repro.degenerate_tasks(per_task, random_scores) == []
+    assert repro.degenerate_tasks(per_task, {"a": 200.0, "b": -5.0}) == ["a"]
+
+
+def test_binned_curve():
+    steps, returns = repro.binned_curve(np.array([1.0, 3.0, 0.0, 8.0]),
+                                        np.array([1.0, 1.0, 0.0, 2.0]), 10, 2)
+    assert steps == [20, 40] and returns == [2.0, 4.0]
+    _, returns = repro.binned_curve(np.zeros(4), np.zeros(4), 10, 4)
+    assert returns == [None] * 4
+
+
+def test_table1_settings_and_paper_scores_match_the_issue():
+    assert list(repro.TABLE1_SETTINGS) == [
+        "no_clip", "clip_0.1", "clip_0.2", "clip_0.3", "adaptive_kl_0.003",
+        "adaptive_kl_0.01", "adaptive_kl_0.03", "fixed_kl_0.3", "fixed_kl_1", "fixed_kl_3",
+        "fixed_kl_10"]
+    assert list(repro.PAPER_TABLE1.values()) == [
+        -0.39, 0.76, 0.82, 0.70, 0.68, 0.74, 0.71, 0.62, 0.71, 0.72, 0.69]
+    assert repro.DEFAULT_BACKENDS["brax/halfcheetah"] == "generalized"
+    assert repro.DEFAULT_BACKENDS["brax/reacher"] == "mjx"
+    assert repro.DEFAULT_BACKENDS["brax/swimmer"] == "mjx"
+
+
+def test_dry_run_prints_an_estimate(capsys, tmp_path):
+    assert repro.main(["--dry-run", "--workers", "8", "--out", str(tmp_path / "out")]) == 0
+    out = capsys.readouterr().out
+    assert "table1:brax/halfcheetah" in out and "total on one GPU" in out
+    assert "compare:brax/hopper:a2c" in out and "compare:brax/hopper:ppo_clip" not in out
+    assert "longest of 8 workers" in out
+    assert not (tmp_path / "out").exists()  # a dry run writes nothing
+
+
+def test_workers_get_the_longest_jobs_first():
+    args = repro.parse_args(["--out", "unused"])
+    jobs = repro.planned_jobs(args, repro.Cache(pathlib.Path("unused"), [], False))
+    queues = repro.assign_workers(args, jobs, 8)
+    assert sorted(map(str, sum(queues, []))) == sorted(map(str, jobs))
+    assert str(queues[0][0]) == "table1:brax/halfcheetah"
+    loads = [sum(repro.estimate_seconds(args, job) for job in queue) for queue in queues]
+    assert max(loads) < 1.3 * sum(loads) / len(loads) + 1  # roughly balanced
+
+
+# ---------------------------------------------------------------------------------------
+# Toy-size runs of both experiments (2 of our tasks, 2 settings, 2 seeds, 4096 steps), in a
+# subprocess so that the script sets its XLA flags before JAX starts.
+
+@pytest.fixture(scope="module")
+def toy_out(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    result = subprocess.run([sys.executable, str(SCRIPT), "--toy", "--experiment", "both",
+                             "--out", str(out)], cwd=ROOT, env=env, capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    return out
+
+
+def test_toy_table1_files(toy_out):
+    table = json.loads((toy_out / "table1.json").read_text())
+    for key in ("scores", "per_task", "random_scores", "wall_s", "device", "tasks", "steps",
+                "verdict"):
+        assert key in table
+    assert list(table["scores"]) == ["no_clip", "clip_0.2"]
+    assert set(table["per_task"]) == {"pendulum", "point_reach"}
+    for settings in table["per_task"].values():
+        assert set(settings) == {"no_clip", "clip_0.2"}
+        assert all(len(seeds) == 2 and all(map(math.isfinite, seeds))
+                   for seeds in settings.values())
+    assert set(table["random_scores"]) == {"pendulum", "point_reach"}
+    assert table["wall_s"] > 0 and table["device"].startswith("cpu")
+    assert table["steps"] == 4096
+    markdown = (toy_out / "table1.md").read_text()
+    assert "| setting | ours | paper |" in markdown and "-0.39" in markdown
+    assert "random policy" in markdown and "Agreement with the paper" in markdown
+    curves = json.loads((toy_out / "table1_curves.json").read_text())
+    assert len(curves["pendulum"]["curves"]["clip_0.2"]) == 2
+
+
+def test_toy_compare_files(toy_out):
+    compare = json.loads((toy_out / "compare.json").read_text())
+    for key in ("per_task", "random_scores", "ppo_beats", "verdict", "wall_s", "device"):
+        assert key in compare
+    for algorithms in compare["per_task"].values():
+        assert list(algorithms) == ["ppo_clip", "vanilla_pg", "a2c"]
+        assert all(len(seeds) == 2 for seeds in algorithms.values())
+    # PPO's runs came from Table 1's clip_0.2 lanes of the same program.
+    table = json.loads((toy_out / "table1.json").read_text())
+    for task in ("pendulum", "point_reach"):
+        assert compare["per_task"][task]["ppo_clip"] == table["per_task"][task]["clip_0.2"]
+        assert "table1" in compare["ppo_source"][task]
+    assert (toy_out / "figure3.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "PPO clip beats vanilla_pg" in (toy_out / "compare.md").read_text()
+    curves = json.loads((toy_out / "compare_curves.json").read_text())
+    assert set(curves["point_reach"]) == {"ppo_clip", "vanilla_pg", "a2c"}
+
+
+def test_toy_rerun_reuses_the_finished_tasks(toy_out):
+    before = json.loads((toy_out / "table1.json").read_text())
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    result = subprocess.run([sys.executable, str(SCRIPT), "--toy", "--experiment", "table1",
+                             "--out", str(toy_out)], cwd=ROOT, env=env, capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "running" not in result.stdout  # nothing was trained again
+    after = json.loads((toy_out / "table1.json").read_text())
+    assert after["per_task"] == before["per_task"]
+
+
+def test_toy_workers_run_only_the_missing_jobs(toy_out, tmp_path):
+    # Table 1 is reused from toy_out; the random policy with 4 episodes is a new job, which
+    # runs in a child process; the parent then writes the tables.
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    result = subprocess.run([sys.executable, str(SCRIPT), "--toy", "--experiment", "table1",
+                             "--tasks", "point_reach", "--random-episodes", "4",
+                             "--workers", "2", "--resume", str(toy_out), "--out",
+                             str(tmp_path)], cwd=ROOT, env=env, capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "worker 0: random:point_reach" in result.stdout
+    assert "worker 1" not in result.stdout
+    assert "[random:point_reach] done" in (tmp_path / "logs" / "worker0.log").read_text()
+    table = json.loads((tmp_path / "table1.json").read_text())
+    before = json.loads((toy_out / "table1.json").read_text())
+    assert table["per_task"]["point_reach"] == before["per_task"]["point_reach"]
+    random = json.loads((tmp_path / "raw" / "random__point_reach.json").read_text())
+    assert len(random["returns"]) == 4 and table["random_scores"]["point_reach"] == (
+        pytest.approx(random["score"]))
