@@ -4,7 +4,9 @@ import math
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import Env, State
+from brax.envs.base import State
+
+from .base import PureJaxEnv
 
 GRAVITY = 9.8
 CART_MASS = 1.0
@@ -18,7 +20,7 @@ X_LIMIT = 2.4
 THETA_LIMIT = 12 * 2 * math.pi / 360
 
 
-class CartPole(Env):
+class CartPole(PureJaxEnv):
     """Keep a pole upright on a cart by pushing the cart (Barto et al. 1983; Gym CartPole).
 
     State ``pipeline_state`` and observation, shape ``(4,)``:
@@ -41,6 +43,8 @@ class CartPole(Env):
     steps survived. Reset draws every state component from U[-0.05, 0.05].
     Default time limit: 500 steps.
     """
+
+    obs_dim = 4
 
     default_episode_length: int = 500
 
@@ -71,18 +75,4 @@ class CartPole(Env):
             done=fallen.astype(jnp.float32),
         )
 
-    @property
-    def observation_size(self) -> int:
-        return 4
 
-    @property
-    def action_size(self) -> int:
-        return 1
-
-    @property
-    def action_range(self) -> tuple[float, float]:
-        return (-1.0, 1.0)
-
-    @property
-    def backend(self) -> str:
-        return "jax"

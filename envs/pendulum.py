@@ -2,7 +2,9 @@
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import Env, State
+from brax.envs.base import State
+
+from .base import PureJaxEnv
 
 GRAVITY = 10.0
 MASS = 1.0
@@ -17,7 +19,7 @@ def angle_normalize(angle: jax.Array) -> jax.Array:
     return jnp.mod(angle + jnp.pi, 2 * jnp.pi) - jnp.pi
 
 
-class Pendulum(Env):
+class Pendulum(PureJaxEnv):
     """Swing a torque-limited pendulum up and hold it upright (Gym's Pendulum-v1).
 
     State ``pipeline_state``: ``[theta, theta_dot]``, shape ``(2,)``, with theta
@@ -36,6 +38,9 @@ class Pendulum(Env):
     terminates (``done`` is always 0); episodes end only by the library's time
     limit, 200 steps by default, as in Gym.
     """
+
+    obs_dim = 3
+    action_bounds = (-MAX_TORQUE, MAX_TORQUE)
 
     default_episode_length: int = 200
 
@@ -63,22 +68,6 @@ class Pendulum(Env):
             reward=-cost,
             done=jnp.zeros((), jnp.float32),
         )
-
-    @property
-    def observation_size(self) -> int:
-        return 3
-
-    @property
-    def action_size(self) -> int:
-        return 1
-
-    @property
-    def action_range(self) -> tuple[float, float]:
-        return (-MAX_TORQUE, MAX_TORQUE)
-
-    @property
-    def backend(self) -> str:
-        return "jax"
 
 
 def _observe(physics: jax.Array) -> jax.Array:

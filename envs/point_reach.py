@@ -4,7 +4,9 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import Env, State
+from brax.envs.base import State
+
+from .base import PureJaxEnv
 
 STEP_SCALE = 0.1
 ARENA_HALF_WIDTH = 1.5
@@ -17,7 +19,7 @@ class PointReachState(NamedTuple):
     goal: jax.Array
 
 
-class PointReach(Env):
+class PointReach(PureJaxEnv):
     """Drive a point to a goal with velocity commands.
 
     State ``pipeline_state``: a :class:`PointReachState`. Observation, shape
@@ -30,6 +32,9 @@ class PointReach(Env):
     Reset draws position and goal independently from U[-1, 1]^2. The task never
     terminates; the default time limit is 50 steps.
     """
+
+    obs_dim = 4
+    act_dim = 2
 
     default_episode_length: int = 50
 
@@ -58,22 +63,6 @@ class PointReach(Env):
             reward=-jnp.linalg.norm(physics.goal - position),
             done=jnp.zeros((), jnp.float32),
         )
-
-    @property
-    def observation_size(self) -> int:
-        return 4
-
-    @property
-    def action_size(self) -> int:
-        return 2
-
-    @property
-    def action_range(self) -> tuple[float, float]:
-        return (-1.0, 1.0)
-
-    @property
-    def backend(self) -> str:
-        return "jax"
 
 
 def _observe(physics: PointReachState) -> jax.Array:

@@ -5,27 +5,15 @@ Each has a 1-D observation and a 1-D action in ``[-1, 1]``; every array is float
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import Env, State
+from brax.envs.base import State
+
+from .base import PureJaxEnv
 
 
-class _ProbeEnv(Env):
+class _ProbeEnv(PureJaxEnv):
     """Shared sizes and bounds of the probe environments."""
 
-    @property
-    def observation_size(self) -> int:
-        return 1
-
-    @property
-    def action_size(self) -> int:
-        return 1
-
-    @property
-    def action_range(self) -> tuple[float, float]:
-        return (-1.0, 1.0)
-
-    @property
-    def backend(self) -> str:
-        return "jax"
+    obs_dim = 1
 
 
 def _clipped_scalar(action: jax.Array) -> jax.Array:
