@@ -236,3 +236,21 @@ def test_unknown_env_names_the_choices():
         environments.make_env("no_such_env")
     for name in ("pendulum", "cartpole", "probe_bandit", "probe_value"):
         assert name in str(info.value)
+
+
+def test_rollout_reset_redraws_starts_once_per_rollout():
+    # probe_target's observation is its random target: a start state made visible.
+    env = environments.make_env("probe_target", episode_length=2, reset="rollout")
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    step = jax.jit(env.step)
+    refresh = jax.jit(env.refresh_starts)
+    action = jnp.zeros((1,))
+    starts = []
+    for _ in range(3):  # three rollouts of two episodes each
+        state = refresh(state)
+        stored = float(state.info["first_obs"][0])
+        for _ in range(2):
+            state = step(step(state, action), action)
+            starts.append(float(state.obs[0]))
+        assert starts[-2:] == [stored, stored]  # both episodes of a rollout restart there
+    assert len(set(starts)) == 3  # and every rollout draws a new start

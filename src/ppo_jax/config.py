@@ -16,7 +16,7 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 
 OBJECTIVES = ("pg", "cpi", "clip", "kl", "clip_kl")
-RESETS = ("random", "cached")
+RESETS = ("random", "rollout", "cached")
 ACTIVATIONS = ("tanh", "relu", "elu", "silu", "swish")
 BACKENDS = ("generalized", "mjx", "positional", "spring")
 
@@ -54,8 +54,10 @@ class PPOConfig:
                                  "positional, spring); default: the env's own")
     episode_length: int | None = _field(None, "time limit in env steps (truncation); default: "
                                         "the env's own (1000 for Brax envs)")
-    reset: str = _field("random", "auto-reset: 'random' draws a fresh start state each "
-                        "episode, 'cached' restarts every env slot from its first state")
+    reset: str = _field("random", "auto-reset: 'random' draws a fresh start state for every "
+                        "episode (one env.reset per env step); 'rollout' draws one fresh start "
+                        "per env slot at the start of every rollout (an env.reset per slot per "
+                        "iteration); 'cached' restarts every slot from its first state forever")
     nan_termination: bool = _field(True, "end an episode whose physics turns non-finite as "
                                    "terminated (counted in the metrics) instead of poisoning "
                                    "the batch")
@@ -256,7 +258,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         learning_rate=1e-3, gamma=0.95, gae_lambda=0.95, objective="clip", clip_eps=0.2,
         entropy_coef=0.0, total_steps=300_000, anneal_lr=True, log_every=10,
     ),
-    # Brax tasks, with the PPO settings Brax publishes in its training notebook
+    # Brax tasks. Our one change to Brax's recipe: reset="rollout" (a fresh start per env
+    # slot per rollout) instead of Brax's cached starts. The rest: the PPO settings Brax
+    # publishes in its training notebook
     # (github.com/google/brax, notebooks/training.ipynb, `train_fn` per env) and the
     # defaults of brax.training.agents.ppo (0.14.2): clip 0.3, GAE lambda 0.95, value
     # coefficient 0.5, no gradient clipping (max_grad_norm=None there, 0 here), Adam eps
@@ -275,7 +279,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # Ant: 4096 envs, batch 2048, 32 minibatches, unroll 5, 4 epochs: 2048*32/4096 = 16
     # unrolls of 5 -> 80 steps; 327,680 transitions, minibatches of 10,240.
     "brax_ant": dict(
-        env="brax/ant", episode_length=1000, num_envs=4096, unroll_length=80,
+        env="brax/ant", reset="rollout",
+        episode_length=1000, num_envs=4096, unroll_length=80,
         num_minibatches=32, num_epochs=4, total_steps=50_000_000, gamma=0.97,
         gae_lambda=0.95, learning_rate=3e-4, entropy_coef=1e-2, reward_scaling=10.0,
         objective="clip", clip_eps=0.3, value_coef=0.5, max_grad_norm=0.0, adam_eps=1e-8,
@@ -287,7 +292,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # HalfCheetah: 2048 envs, batch 512, 32 minibatches, unroll 20, 8 epochs, gamma 0.95,
     # entropy 1e-3, reward scaling 1: 512*32/2048 = 8 unrolls of 20 -> 160 steps.
     "brax_halfcheetah": dict(
-        env="brax/halfcheetah", episode_length=1000, num_envs=2048, unroll_length=160,
+        env="brax/halfcheetah", reset="rollout",
+        episode_length=1000, num_envs=2048, unroll_length=160,
         num_minibatches=32, num_epochs=8, total_steps=50_000_000, gamma=0.95,
         gae_lambda=0.95, learning_rate=3e-4, entropy_coef=1e-3, reward_scaling=1.0,
         objective="clip", clip_eps=0.3, value_coef=0.5, max_grad_norm=0.0, adam_eps=1e-8,
@@ -299,7 +305,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # Humanoid: 2048 envs, batch 1024, 32 minibatches, unroll 10, 8 epochs, gamma 0.97,
     # entropy 1e-3, reward scaling 0.1: 1024*32/2048 = 16 unrolls of 10 -> 160 steps.
     "brax_humanoid": dict(
-        env="brax/humanoid", episode_length=1000, num_envs=2048, unroll_length=160,
+        env="brax/humanoid", reset="rollout",
+        episode_length=1000, num_envs=2048, unroll_length=160,
         num_minibatches=32, num_epochs=8, total_steps=50_000_000, gamma=0.97,
         gae_lambda=0.95, learning_rate=3e-4, entropy_coef=1e-3, reward_scaling=0.1,
         objective="clip", clip_eps=0.3, value_coef=0.5, max_grad_norm=0.0, adam_eps=1e-8,
@@ -313,7 +320,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # 1024, 32 minibatches, unroll 5, 4 epochs, gamma 0.97, entropy 1e-2, reward scaling 10,
     # 2M steps: 1024*32/2048 = 16 unrolls of 5 -> 80 steps.
     "brax_inverted_pendulum": dict(
-        env="brax/inverted_pendulum", episode_length=1000, num_envs=2048, unroll_length=80,
+        env="brax/inverted_pendulum", reset="rollout",
+        episode_length=1000, num_envs=2048, unroll_length=80,
         num_minibatches=32, num_epochs=4, total_steps=2_000_000, gamma=0.97,
         gae_lambda=0.95, learning_rate=3e-4, entropy_coef=1e-2, reward_scaling=10.0,
         objective="clip", clip_eps=0.3, value_coef=0.5, max_grad_norm=0.0, adam_eps=1e-8,
@@ -324,7 +332,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     ),
     # InvertedDoublePendulum: as InvertedPendulum, 20M steps.
     "brax_inverted_double_pendulum": dict(
-        env="brax/inverted_double_pendulum", episode_length=1000, num_envs=2048,
+        env="brax/inverted_double_pendulum", reset="rollout",
+        episode_length=1000, num_envs=2048,
         unroll_length=80, num_minibatches=32, num_epochs=4, total_steps=20_000_000,
         gamma=0.97, gae_lambda=0.95, learning_rate=3e-4, entropy_coef=1e-2,
         reward_scaling=10.0, objective="clip", clip_eps=0.3, value_coef=0.5,
@@ -338,7 +347,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # steps. Brax also repeats each action 4 times (action_repeat=4); we have no action
     # repeat, so here every policy step is one env step.
     "brax_reacher": dict(
-        env="brax/reacher", episode_length=1000, num_envs=2048, unroll_length=200,
+        env="brax/reacher", reset="rollout",
+        episode_length=1000, num_envs=2048, unroll_length=200,
         num_minibatches=32, num_epochs=8, total_steps=50_000_000, gamma=0.95,
         gae_lambda=0.95, learning_rate=3e-4, entropy_coef=1e-3, reward_scaling=5.0,
         objective="clip", clip_eps=0.3, value_coef=0.5, max_grad_norm=0.0, adam_eps=1e-8,

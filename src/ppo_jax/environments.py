@@ -9,8 +9,9 @@ Names: our own envs (`pendulum`, `cartpole`, ...; see `ppo_jax.envs`) and Brax's
   terminated, with zero reward and a zero final observation, and is counted;
 - `EpisodeLimit`: ends an episode at the time limit and marks it as a truncation, kept apart
   from termination (`info["truncation"]`);
-- `AutoReset`: restarts finished episodes, either from a fresh random start (`"random"`) or
-  from the env slot's first state (`"cached"`), and keeps the true final observation in
+- `AutoReset`: restarts finished episodes from a fresh random start (`"random"`), from a
+  start redrawn once per rollout (`"rollout"`) or from the env slot's first state
+  (`"cached"`), and keeps the true final observation in
   `info["final_obs"]` so GAE bootstraps from it, never from the reset observation;
 - `EpisodeStats`: accumulates the return and length of the running episode and reports them
   in `info` on the step where it ends.
@@ -168,27 +169,45 @@ class EpisodeLimit(Wrapper):
 class AutoReset(Wrapper):
     """Restarts finished episodes; keeps the true final observation in `info["final_obs"]`.
 
-    `mode="random"` draws a fresh start state for every new episode (from a per-env key in
-    `info["reset_key"]`); `mode="cached"` restarts each env slot from its own first state,
-    which is cheaper (no reset computation) but replays the same start forever.
+    Modes:
+      "random": a fresh start state for every new episode, drawn from a per-env key in
+        `info["reset_key"]`; costs an `env.reset` at every step (computed for every env and
+        selected where an episode ended, as vmapped code must).
+      "rollout": each env slot restarts from a stored start state that `refresh_starts`
+        redraws at the start of every rollout: the cost of one reset per slot per rollout,
+        and a fresh start for every episode unless a slot ends two episodes in one rollout.
+      "cached": each env slot restarts from its own first state forever (Brax's behaviour):
+        no reset cost, but the same start replayed.
     """
+
+    MODES = ("random", "rollout", "cached")
 
     def __init__(self, env: Env, mode: str = "random"):
         super().__init__(env)
-        if mode not in ("random", "cached"):
-            raise ValueError(f"reset: got {mode!r}; choose one of: random, cached")
+        if mode not in self.MODES:
+            raise ValueError(f"reset: got {mode!r}; choose one of: {', '.join(self.MODES)}")
         self.mode = mode
 
     def reset(self, rng: jax.Array) -> State:
         key, reset_key = jax.random.split(rng)
         state = self.env.reset(key)
         info = {**state.info, "final_obs": state.obs}
-        if self.mode == "random":
+        if self.mode != "cached":
             info["reset_key"] = reset_key
-        else:
+        if self.mode != "random":
             info["first_pipeline_state"] = state.pipeline_state
             info["first_obs"] = state.obs
         return state.replace(info=info)
+
+    def refresh_starts(self, state: State) -> State:
+        """Mode "rollout": redraws the slot's stored start state; other modes: unchanged."""
+        if self.mode != "rollout":
+            return state
+        next_key, key = jax.random.split(state.info["reset_key"])
+        fresh = self.env.reset(key)
+        return state.replace(info={**state.info, "reset_key": next_key,
+                                   "first_pipeline_state": fresh.pipeline_state,
+                                   "first_obs": fresh.obs})
 
     def step(self, state: State, action: jax.Array) -> State:
         own_keys = ("final_obs", "reset_key", "first_pipeline_state", "first_obs")

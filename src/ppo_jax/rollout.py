@@ -78,6 +78,10 @@ def rollout(env: Env, env_state: State, act: Callable[[jax.Array, jax.Array], Po
       The env state after T steps, the `Transition` batch and the episode sums.
     """
     step = jax.vmap(env.step)
+    # reset="rollout": fresh start states for this rollout, one env.reset per slot.
+    refresh_starts = getattr(env, "refresh_starts", None)
+    if refresh_starts is not None:
+        env_state = jax.vmap(refresh_starts)(env_state)
 
     def one_step(carry, step_key):
         state = carry

@@ -1,0 +1,757 @@
+"""Throughput benchmark: the raw env-step rate, our PPO and Brax's own PPO, on one card.
+
+    python scripts/benchmark.py --gpu            # the issue's table; one 10-minute GPU call
+    python scripts/benchmark.py --tiny           # the same code at toy sizes (CPU smoke test)
+
+For every row (env, backend, num_envs) it measures, on the same device and in one run:
+
+1. raw: `lax.scan` of the vmapped `env.step` of the raw Brax env with uniform random actions
+   (no wrappers, no policy, no learning), compile excluded: the ceiling for that env;
+2. ours: `ppo_jax.make_update_step` (compile timed ahead of time), env steps per second over
+   whole iterations, and the time from the worker process's launch to its first iteration;
+   where asked, the same with `reset="cached"`, the SGD phase alone (`ppo_update` on a batch
+   of the same shape) and an evaluation;
+3. Brax: `brax.training.agents.ppo.train` with the same env, backend, num_envs and the same
+   transitions, minibatches and epochs per update (see PRESETS in ppo_jax.config for how
+   our unroll relates to Brax's unroll and batch size); its steps per second and compile
+   time from its progress_fn (one training step per epoch, evals off), then an evaluation.
+
+Both evaluations run the same code: `eval_envs` envs of the raw env for `episode_length`
+steps with the stochastic policy (Brax's default, deterministic_eval=False) and report the
+mean return of each env's first episode, after the same number of env steps.
+
+Each (row, trainer) pair runs in its own worker process, so "launch to first iteration"
+includes interpreter start, imports and compilation, and one failing or slow measurement
+cannot take the others down. Every worker has a time budget; the whole run has a deadline.
+Results go to `--out` (benchmarks/ by default) and to $OUT when that is set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import functools
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@dataclasses.dataclass(frozen=True)
+class Row:
+    """One benchmark row; ours and Brax see the same data per update."""
+
+    env: str                 # Brax env name
+    backend: str
+    preset: str              # ppo_jax preset with the Brax task's settings
+    num_envs: int
+    unroll_length: int       # ours: steps per env per iteration
+    brax_unroll_length: int  # Brax: steps per unroll; Brax batch_size follows from it
+    episode_length: int = 1000
+    num_minibatches: int | None = None  # default: the preset's
+    num_epochs: int | None = None       # default: the preset's
+    evaluate: bool = False
+    reset_variants: bool = False  # also time ours with reset="cached"
+    sgd_breakdown: bool = True    # also time the SGD phase alone
+    target_s: float = 5.0         # time spent on the timed iterations of each trainer
+    min_iterations: int = 3
+    max_iterations: int = 40
+    raw_steps: int = 200          # scan length of one raw measurement call
+    eval_envs: int = 128
+    ours_budget_s: float = 200.0
+    brax_budget_s: float = 150.0
+
+    @property
+    def name(self) -> str:
+        return f"{self.env}/{self.backend}/{self.num_envs}"
+
+
+# Brax's published settings at 4096 envs: Ant exactly; HalfCheetah and Humanoid moved from
+# 2048 to 4096 envs with the same 327,680 transitions per update (Brax batch_size 512 and
+# 1024 as published, 4 and 8 unrolls per env instead of 8 and 16).
+GPU_ROWS = [
+    Row("ant", "mjx", "brax_ant", 4096, 80, 5, reset_variants=True, target_s=3.0,
+        ours_budget_s=130.0, brax_budget_s=100.0),
+    Row("ant", "generalized", "brax_ant", 4096, 80, 5, reset_variants=True, target_s=3.0,
+        ours_budget_s=130.0, brax_budget_s=100.0),
+    Row("humanoid", "mjx", "brax_humanoid", 4096, 80, 10, sgd_breakdown=False, target_s=2.0,
+        ours_budget_s=90.0, brax_budget_s=90.0),
+    Row("halfcheetah", "mjx", "brax_halfcheetah", 4096, 80, 20, sgd_breakdown=False,
+        target_s=2.0, ours_budget_s=90.0, brax_budget_s=90.0),
+    Row("halfcheetah", "generalized", "brax_halfcheetah", 4096, 80, 20, sgd_breakdown=False,
+        target_s=2.0, ours_budget_s=90.0, brax_budget_s=90.0),
+]
+# CPU smoke test: the same code paths at toy sizes.
+TINY_ROWS = [
+    Row("inverted_pendulum", "generalized", "brax_inverted_pendulum", 8, 16, 4,
+        episode_length=100, num_minibatches=4, num_epochs=2, evaluate=True,
+        reset_variants=True, target_s=0.5, min_iterations=2, max_iterations=4, raw_steps=20,
+        eval_envs=8, ours_budget_s=400.0, brax_budget_s=400.0),
+]
+TINY_MJX_ROWS = [dataclasses.replace(TINY_ROWS[0], backend="mjx")]
+
+
+# ----------------------------------------------------------------------------------------
+# Workers (run in their own process).
+
+
+def _now() -> float:
+    return time.time()
+
+
+class _Recorder:
+    """Writes the worker's results to a JSON file after every measurement."""
+
+    def __init__(self, path: str):
+        self.path = path
+        self.data: dict[str, Any] = {"errors": []}
+
+    def set(self, **values: Any) -> None:
+        self.data.update(values)
+        self.flush()
+
+    def error(self, what: str, exc: BaseException) -> None:
+        self.data["errors"].append(f"{what}: {type(exc).__name__}: {str(exc)[:300]}")
+        self.flush()
+
+    def flush(self) -> None:
+        tmp = self.path + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(self.data, f)
+        os.replace(tmp, self.path)
+
+
+def _log(message: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {message}", flush=True)
+
+
+def _ppo_settings(row: Row) -> dict[str, Any]:
+    """The preset's fields with this row's shape (our field names)."""
+    from ppo_jax.config import PRESETS
+
+    settings = dict(PRESETS[row.preset])
+    settings.update(env=f"brax/{row.env}", backend=row.backend, num_envs=row.num_envs,
+                    unroll_length=row.unroll_length, episode_length=row.episode_length)
+    if row.num_minibatches is not None:
+        settings["num_minibatches"] = row.num_minibatches
+    if row.num_epochs is not None:
+        settings["num_epochs"] = row.num_epochs
+    return settings
+
+
+def brax_kwargs(row: Row) -> dict[str, Any]:
+    """`brax.training.agents.ppo.train` arguments with the same data per update as ours."""
+    s = _ppo_settings(row)
+    unrolls_per_env, rest = divmod(row.unroll_length, row.brax_unroll_length)
+    assert rest == 0, "our unroll must be a whole number of Brax unrolls"
+    batch_size, rest = divmod(row.num_envs * unrolls_per_env, s["num_minibatches"])
+    assert rest == 0, "Brax's batch_size * num_minibatches must be num_envs * unrolls"
+    return dict(
+        num_envs=row.num_envs, episode_length=row.episode_length,
+        unroll_length=row.brax_unroll_length, batch_size=batch_size,
+        num_minibatches=s["num_minibatches"], num_updates_per_batch=s["num_epochs"],
+        learning_rate=s["learning_rate"], entropy_cost=s["entropy_coef"],
+        discounting=s["gamma"], gae_lambda=s["gae_lambda"],
+        reward_scaling=s["reward_scaling"], clipping_epsilon=s["clip_eps"],
+        vf_loss_coefficient=s["value_coef"],
+        max_grad_norm=s["max_grad_norm"] if s["max_grad_norm"] > 0 else None,
+        normalize_observations=s["normalize_observations"],
+        normalize_advantage=s["normalize_advantages"],
+    )
+
+
+def _time_calls(fn, state, *, target_s: float, min_calls: int, max_calls: int):
+    """Calls `state = fn(state)` until target_s has passed; returns (state, call times)."""
+    import jax
+
+    times = []
+    start = time.perf_counter()
+    while len(times) < max_calls and (len(times) < min_calls
+                                      or time.perf_counter() - start < target_s):
+        t = time.perf_counter()
+        state = fn(state)
+        jax.block_until_ready(state)
+        times.append(time.perf_counter() - t)
+    return state, times
+
+
+def _first_episode_return(env, act, params, key, num_envs: int, episode_length: int):
+    """Mean return of every env's first episode (capped at episode_length), raw env."""
+    import jax
+    import jax.numpy as jnp
+
+    reset_key, act_key = jax.random.split(key)
+    state = jax.vmap(env.reset)(jax.random.split(reset_key, num_envs))
+
+    def one_step(carry, step_key):
+        state, total, alive = carry
+        state = jax.vmap(env.step)(state, act(params, state.obs, step_key))
+        total = total + alive * state.reward
+        alive = alive * (1.0 - state.done)
+        return (state, total, alive), None
+
+    ones = jnp.ones((num_envs,), jnp.float32)
+    (_, total, _), _ = jax.lax.scan(one_step, (state, 0.0 * ones, ones),
+                                    jax.random.split(act_key, episode_length))
+    return jnp.mean(total)
+
+
+def _raw_env(row: Row):
+    from brax import envs as brax_envs
+
+    return brax_envs.get_environment(row.env, backend=row.backend)
+
+
+def measure_raw(row: Row, rec: _Recorder, budget_end: float) -> None:
+    """Raw env-step rate: scan of vmapped env.step, uniform random actions in [-1, 1]."""
+    import jax
+
+    env = _raw_env(row)
+    keys = jax.random.split(jax.random.PRNGKey(1), row.num_envs)
+    state = jax.jit(jax.vmap(env.reset))(keys)
+
+    def run(state, key):
+        def body(state, step_key):
+            action = jax.random.uniform(step_key, (row.num_envs, env.action_size),
+                                        minval=-1.0, maxval=1.0)
+            return jax.vmap(env.step)(state, action), None
+
+        state, _ = jax.lax.scan(body, state, jax.random.split(key, row.raw_steps))
+        return state
+
+    t = time.perf_counter()
+    compiled = jax.jit(run, donate_argnums=(0,)).lower(state, jax.random.PRNGKey(2)).compile()
+    compile_s = time.perf_counter() - t
+    counter = [0]
+
+    def call(state):
+        counter[0] += 1
+        return compiled(state, jax.random.PRNGKey(100 + counter[0]))
+
+    state = call(state)  # warm-up
+    jax.block_until_ready(state)
+    target = min(3.0, max(0.5, budget_end - _now() - 5.0))
+    _, times = _time_calls(call, state, target_s=target, min_calls=2, max_calls=200)
+    steps = row.raw_steps * row.num_envs
+    rec.set(raw_sps=steps * len(times) / sum(times), raw_compile_s=compile_s,
+            raw_calls=len(times), raw_steps_per_call=steps,
+            raw_call_s_spread=[min(times), max(times)])
+    _log(f"raw {row.name}: {rec.data['raw_sps']:,.0f} steps/s (compile {compile_s:.1f} s)")
+
+
+def _ours_config(row: Row, **changes: Any):
+    from ppo_jax.config import PPOConfig
+
+    settings = _ppo_settings(row)
+    settings.update(changes)
+    return PPOConfig.from_dict(settings)
+
+
+def _train_ours(row: Row, config, *, target_s: float, min_iterations: int,
+                max_iterations: int):
+    """Init, AOT compile, first iteration, timed iterations. Returns (state, record)."""
+    import jax
+
+    import ppo_jax
+
+    t = time.perf_counter()
+    state = jax.jit(functools.partial(ppo_jax.init, config))(jax.random.PRNGKey(0))
+    jax.block_until_ready(state)
+    init_s = time.perf_counter() - t
+    step = ppo_jax.make_update_step(config, donate=True)
+    t = time.perf_counter()
+    lowered = step.lower(state)
+    trace_s = time.perf_counter() - t
+    compiled = lowered.compile()
+    compile_s = time.perf_counter() - t
+    t = time.perf_counter()
+    state, metrics = compiled(state)
+    jax.block_until_ready((state, metrics))
+    first_call_s = time.perf_counter() - t
+    first_done = _now()
+
+    def call(carry):
+        return compiled(carry[0])
+
+    (state, metrics), times = _time_calls(call, (state, metrics), target_s=target_s,
+                                          min_calls=min_iterations - 1,
+                                          max_calls=max_iterations - 1)
+    iteration_s = sum(times) / len(times)
+    record = dict(
+        sps=config.batch_size / iteration_s, iteration_s=iteration_s,
+        iteration_s_spread=[min(times), max(times)], compile_s=compile_s,
+        trace_s=trace_s, init_s=init_s, first_call_s=first_call_s,
+        iterations=1 + len(times), first_done=first_done,
+        episode_return=float(metrics["episode_return"]),
+    )
+    return state, record
+
+
+def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) -> None:
+    import jax
+    import numpy as np
+
+    import ppo_jax
+    from ppo_jax import environments
+    from ppo_jax.config import RESETS
+    from ppo_jax.networks import make_networks
+    from ppo_jax.rollout import Transition, policy_action
+
+    rec.set(device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform)
+    config = _ours_config(row)
+    _log(f"ours {row.name}: start ({config.batch_size} transitions per iteration)")
+    state, r = _train_ours(row, config, target_s=row.target_s,
+                           min_iterations=row.min_iterations,
+                           max_iterations=row.max_iterations)
+    rec.set(ours_sps=r["sps"], ours_iteration_s=r["iteration_s"],
+            ours_iteration_s_spread=r["iteration_s_spread"], ours_compile_s=r["compile_s"],
+            ours_trace_s=r["trace_s"], ours_init_s=r["init_s"],
+            ours_first_call_s=r["first_call_s"], ours_iterations=r["iterations"],
+            ours_first_iter_s=r["first_done"] - launched,
+            ours_train_return=r["episode_return"],
+            steps_per_iteration=config.batch_size, reset=config.reset)
+    _log(f"ours {row.name}: {r['sps']:,.0f} steps/s, compile {r['compile_s']:.1f} s, "
+         f"first iteration {r['first_done'] - launched:.1f} s after launch")
+
+    def remaining() -> float:
+        return budget_end - _now()
+
+    try:
+        measure_raw(row, rec, budget_end)
+    except Exception as exc:  # noqa: BLE001 - record and go on
+        rec.error("raw", exc)
+    # An optional measurement costs about one compile of the env step.
+    cost = r["compile_s"] + 5.0
+
+    if row.evaluate and remaining() > cost:
+        try:
+            env = _raw_env(row)
+            networks = make_networks(config, env.action_size)
+            low, high = environments.action_range(env)
+
+            def act(params, obs, key):
+                policy_params, obs_stats = params
+                return policy_action(networks.policy, policy_params, obs_stats, obs, key,
+                                     normalize=config.normalize_observations,
+                                     obs_clip=config.obs_clip, squash=config.squash,
+                                     action_low=low, action_high=high).action
+
+            evaluate = jax.jit(functools.partial(_first_episode_return, env, act,
+                                                 num_envs=row.eval_envs,
+                                                 episode_length=row.episode_length))
+            params = (state.params.policy, state.obs_stats)
+            t = time.perf_counter()
+            value = float(evaluate(params, jax.random.PRNGKey(7)))
+            rec.set(ours_eval_return=value, eval_steps=r["iterations"] * config.batch_size,
+                    ours_eval_s=time.perf_counter() - t)
+            _log(f"ours {row.name}: eval return {value:.1f}")
+        except Exception as exc:  # noqa: BLE001
+            rec.error("ours eval", exc)
+
+    if row.sgd_breakdown and remaining() > 20.0:
+        try:
+            rng = np.random.default_rng(0)
+            shape = (config.unroll_length, config.num_envs)
+            obs_dim = state.env_state.obs.shape[-1]
+            action_dim = state.params.policy["params"]["log_std"].shape[-1]
+
+            def normal(*dims):
+                return rng.standard_normal(shape + dims).astype(np.float32)
+
+            batch = Transition(obs=normal(obs_dim), raw_actions=normal(action_dim),
+                               log_probs=normal() - 5.0, rewards=normal(),
+                               terminations=np.zeros(shape, np.float32),
+                               truncations=np.zeros(shape, np.float32),
+                               next_obs=normal(obs_dim))
+            batch = jax.device_put(batch)
+            update = jax.jit(ppo_jax.ppo_update_fn, static_argnames=("config",))
+            t = time.perf_counter()
+            compiled_update = update.lower(state, batch, config=config).compile()
+            sgd_compile_s = time.perf_counter() - t
+
+            def call(carry):
+                return compiled_update(carry[0], batch)
+
+            _, times = _time_calls(call, compiled_update(state, batch),
+                                   target_s=min(2.0, row.target_s), min_calls=3,
+                                   max_calls=20)
+            sgd_s = sum(times) / len(times)
+            rec.set(sgd_s_per_iter=sgd_s, sgd_compile_s=sgd_compile_s)
+            _log(f"ours {row.name}: SGD phase alone {sgd_s * 1e3:.1f} ms per iteration")
+        except Exception as exc:  # noqa: BLE001
+            rec.error("sgd breakdown", exc)
+
+    for other in (mode for mode in RESETS if mode != config.reset):
+        if not (row.reset_variants and remaining() > cost + row.target_s):
+            break
+        try:
+            _, rc = _train_ours(row, config.replace(reset=other), target_s=row.target_s / 2,
+                                min_iterations=row.min_iterations,
+                                max_iterations=row.max_iterations)
+            rec.set(**{f"ours_{other}_sps": rc["sps"], f"ours_{other}_compile_s":
+                       rc["compile_s"], f"ours_{other}_iteration_s": rc["iteration_s"]})
+            _log(f"ours {row.name} reset={other}: {rc['sps']:,.0f} steps/s")
+        except Exception as exc:  # noqa: BLE001
+            rec.error("reset variant", exc)
+
+
+def _install_brax_shim() -> None:
+    """jax.device_put_replicated / device_put_sharded were removed from JAX; Brax 0.14.2's
+    PPO still calls them. Stacking the value once per device is what pmap accepts."""
+    import jax
+    import jax.numpy as jnp
+
+    # The stacked value goes through an identity pmap over Brax's axis name ("i", its
+    # _PMAP_AXIS_NAME) so that it carries the same sharding as the outputs of Brax's pmaps;
+    # a plain stacked array (or another axis name) makes Brax's training epoch compile twice.
+    if not hasattr(jax, "device_put_replicated"):
+        def device_put_replicated(x, devices):
+            stacked = jax.tree.map(lambda a: jnp.stack([jnp.asarray(a)] * len(devices)), x)
+            return jax.pmap(lambda t: t, axis_name="i", devices=devices)(stacked)
+
+        jax.device_put_replicated = device_put_replicated
+    if not hasattr(jax, "device_put_sharded"):
+        def device_put_sharded(shards, devices):
+            stacked = jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *shards)
+            return jax.pmap(lambda t: t, axis_name="i", devices=devices)(stacked)
+
+        jax.device_put_sharded = device_put_sharded
+
+
+def worker_brax(row: Row, rec: _Recorder, launched: float, budget_end: float,
+                iterations: int) -> None:
+    import jax
+    import numpy as np
+
+    _install_brax_shim()
+    from brax.training.agents.ppo import train as brax_ppo
+
+    rec.set(device=jax.devices()[0].device_kind)
+    kwargs = brax_kwargs(row)
+    steps_per_iteration = (kwargs["batch_size"] * kwargs["unroll_length"]
+                           * kwargs["num_minibatches"])
+    rec.set(brax_kwargs=kwargs, brax_steps_per_iteration=steps_per_iteration)
+    _log(f"brax {row.name}: start, {iterations} iterations of {steps_per_iteration}")
+    progress: list[tuple[float, int, float, float]] = []
+
+    def progress_fn(step, metrics):
+        progress.append((_now(), int(step), float(metrics.get("training/sps", np.nan)),
+                         float(metrics.get("training/walltime", np.nan))))
+        if len(progress) == 1:
+            rec.set(brax_first_iter_s=progress[0][0] - launched)
+        else:  # provisional, in case the worker runs out of time before train() returns
+            later = np.diff([p[3] for p in progress])
+            rec.set(brax_sps=steps_per_iteration / float(np.mean(later)),
+                    brax_compile_s=progress[0][3] - float(np.mean(later)))
+
+    env = _raw_env(row)
+    t = time.perf_counter()
+    # One training step per Brax "epoch" so that progress_fn times every iteration; evals
+    # off during training (ours runs none either); one evaluation afterwards.
+    make_policy, params, _ = brax_ppo.train(
+        environment=env, num_timesteps=iterations * steps_per_iteration,
+        num_evals=iterations + 1, run_evals=False, progress_fn=progress_fn, seed=0,
+        **kwargs)
+    train_s = time.perf_counter() - t
+    walltimes = np.array([p[3] for p in progress])
+    epoch_s = np.diff(np.concatenate([[0.0], walltimes]))
+    later = epoch_s[1:] if len(epoch_s) > 1 else epoch_s
+    # An epoch far slower than the median one compiled again (it should not): its excess
+    # counts as compile time, not as training.
+    recompiled = later > 3.0 * np.median(later)
+    steady = later[~recompiled]
+    iteration_s = float(np.mean(steady))
+    rec.set(brax_sps=steps_per_iteration / iteration_s, brax_iteration_s=iteration_s,
+            brax_iteration_s_spread=[float(steady.min()), float(steady.max())],
+            brax_compile_s=float(epoch_s[0] - iteration_s),
+            brax_recompile_s=float(np.sum(later[recompiled] - iteration_s)),
+            brax_iterations=len(progress), brax_train_call_s=train_s,
+            brax_epoch_s=[float(e) for e in epoch_s])
+    _log(f"brax {row.name}: {rec.data['brax_sps']:,.0f} steps/s, compile "
+         f"{rec.data['brax_compile_s']:.1f} s, first iteration "
+         f"{rec.data['brax_first_iter_s']:.1f} s after launch")
+
+    if row.evaluate and budget_end - _now() > 20.0:
+        try:
+            def act(params, obs, key):
+                action, _ = make_policy(params, deterministic=False)(obs, key)
+                return action
+
+            evaluate = jax.jit(functools.partial(_first_episode_return, env, act,
+                                                 num_envs=row.eval_envs,
+                                                 episode_length=row.episode_length))
+            value = float(evaluate(params, jax.random.PRNGKey(7)))
+            rec.set(brax_eval_return=value, brax_eval_steps=len(progress) * steps_per_iteration)
+            _log(f"brax {row.name}: eval return {value:.1f}")
+        except Exception as exc:  # noqa: BLE001
+            rec.error("brax eval", exc)
+
+
+def run_worker(args: argparse.Namespace) -> int:
+    row = Row(**json.loads(args.row))
+    rec = _Recorder(args.result)
+    try:
+        if args.worker == "ours":
+            worker_ours(row, rec, args.launched, args.budget_end)
+        else:
+            worker_brax(row, rec, args.launched, args.budget_end, args.iterations)
+    except Exception as exc:  # noqa: BLE001
+        import traceback
+
+        traceback.print_exc()
+        rec.error(args.worker, exc)
+        return 1
+    return 0
+
+
+# ----------------------------------------------------------------------------------------
+# The parent: runs the workers, merges their results, writes the files.
+
+
+def _versions() -> dict[str, str]:
+    from importlib import metadata
+
+    out = {"python": platform.python_version()}
+    for name in ("jax", "jaxlib", "brax", "mujoco", "mujoco-mjx", "flax", "optax"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "?"
+    return out
+
+
+def _spawn(kind: str, row: Row, out_dir: Path, timeout_s: float, log, **extra: Any
+           ) -> dict[str, Any]:
+    result = out_dir / f".{kind}-{row.env}-{row.backend}-{row.num_envs}.json"
+    result.unlink(missing_ok=True)
+    launched = _now()
+    budget_end = launched + timeout_s - 3.0
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", kind,
+           "--row", json.dumps(dataclasses.asdict(row)), "--result", str(result),
+           "--launched", repr(launched), "--budget-end", repr(budget_end)]
+    for key, value in extra.items():
+        cmd += [f"--{key.replace('_', '-')}", str(value)]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    status = "ok"
+    try:
+        proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True, timeout=timeout_s, env=env)
+        output = proc.stdout
+        if proc.returncode != 0:
+            status = f"exit {proc.returncode}"
+    except subprocess.TimeoutExpired as exc:
+        output = exc.stdout.decode() if isinstance(exc.stdout, bytes) else (exc.stdout or "")
+        status = f"timed out after {timeout_s:.0f} s"
+    log.write(f"===== {kind} {row.name} ({status}, {_now() - launched:.1f} s)\n{output}\n")
+    log.flush()
+    for line in output.splitlines():
+        if line.startswith("[") or "Error" in line:
+            print(f"  {kind}: {line}", flush=True)
+    data = json.loads(result.read_text()) if result.exists() else {"errors": []}
+    result.unlink(missing_ok=True)
+    if status != "ok":
+        data.setdefault("errors", []).append(f"{kind} worker {status}")
+    data[f"{kind}_wall_s"] = _now() - launched
+    return data
+
+
+def _ratio(a: Any, b: Any) -> float | None:
+    return a / b if isinstance(a, (int, float)) and isinstance(b, (int, float)) and b else None
+
+
+def run_parent(args: argparse.Namespace) -> int:
+    rows = TINY_ROWS if args.tiny else GPU_ROWS
+    if args.tiny and args.mjx:
+        rows = rows + TINY_MJX_ROWS
+    if args.rows:
+        wanted = set(args.rows.split(","))
+        rows = [r for r in rows if f"{r.env}/{r.backend}" in wanted]
+    if args.quick:
+        rows = [dataclasses.replace(r, evaluate=False, target_s=min(r.target_s, 2.0))
+                for r in rows]
+    out_dirs = [Path(args.out)]
+    if os.environ.get("OUT"):
+        out_dirs.append(Path(os.environ["OUT"]))
+    for d in out_dirs:
+        d.mkdir(parents=True, exist_ok=True)
+    deadline = _now() + args.budget_s
+    versions = _versions()
+    date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    results: list[dict[str, Any]] = []
+    log = open(out_dirs[-1] / "benchmark.log", "a")
+    print(f"benchmark: {len(rows)} rows, budget {args.budget_s:.0f} s, {versions}", flush=True)
+    for row in rows:
+        data: dict[str, Any] = {
+            "env": row.env, "backend": row.backend, "num_envs": row.num_envs,
+            "preset": row.preset, "unroll_length": row.unroll_length,
+            "brax_unroll_length": row.brax_unroll_length, "date": date, "versions": versions,
+            "mode": "tiny" if args.tiny else "gpu", "errors": [],
+        }
+        left = deadline - _now()
+        if left < 30:
+            data["errors"].append("skipped: out of time budget")
+            results.append(data)
+            continue
+        print(f"== {row.name} ({left:.0f} s left)", flush=True)
+        # Leave Brax's trainer the time it needs in this row: ours drops its optional
+        # measurements first.
+        ours_s = min(row.ours_budget_s, max(left - 5 - (0 if args.no_brax else 65), left / 2))
+        ours = _spawn("ours", row, out_dirs[0], ours_s, log)
+        errors = data["errors"] + ours.pop("errors", [])
+        data.update(ours)
+        iterations = ours.get("ours_iterations", row.min_iterations)
+        left = deadline - _now()
+        if args.no_brax:
+            pass
+        elif left > 30:
+            brax = _spawn("brax", row, out_dirs[0], min(row.brax_budget_s, left - 5), log,
+                          iterations=iterations)
+            errors += brax.pop("errors", [])
+            data.update(brax)
+        else:
+            errors.append("brax skipped: out of time budget")
+        data["errors"] = errors
+        data["ours_over_raw"] = _ratio(data.get("ours_sps"), data.get("raw_sps"))
+        data["ours_over_brax"] = _ratio(data.get("ours_sps"), data.get("brax_sps"))
+        data["ours_cached_over_raw"] = _ratio(data.get("ours_cached_sps"), data.get("raw_sps"))
+        data["ours_cached_over_brax"] = _ratio(data.get("ours_cached_sps"),
+                                               data.get("brax_sps"))
+        data["brax_over_raw"] = _ratio(data.get("brax_sps"), data.get("raw_sps"))
+        data["ours_first_over_brax_first"] = _ratio(data.get("ours_first_iter_s"),
+                                                    data.get("brax_first_iter_s"))
+        if data.get("sgd_s_per_iter") and data.get("ours_iteration_s") and data.get("raw_sps"):
+            raw_iter_s = data["steps_per_iteration"] / data["raw_sps"]
+            data["profile_s_per_iter"] = {
+                "total": data["ours_iteration_s"],
+                "env_step_raw": raw_iter_s,
+                "sgd_phase": data["sgd_s_per_iter"],
+                "rest (policy, wrappers, reset, GAE inputs)":
+                    data["ours_iteration_s"] - raw_iter_s - data["sgd_s_per_iter"],
+            }
+        results.append(data)
+        for d in out_dirs:
+            write_results(results, d, tiny=args.tiny)
+    log.close()
+    for d in out_dirs:
+        write_results(results, d, tiny=args.tiny)
+    print(summary_table(results), flush=True)
+    return 0
+
+
+def _fmt(value: Any, spec: str = ",.0f") -> str:
+    return "-" if not isinstance(value, (int, float)) else format(value, spec)
+
+
+COLUMNS = [
+    ("env", "env", None), ("backend", "backend", None), ("num_envs", "envs", "d"),
+    ("raw_sps", "raw SPS", ",.0f"), ("ours_sps", "ours SPS", ",.0f"),
+    ("ours_over_raw", "ours/raw", ".2f"), ("ours_cached_sps", "ours cached SPS", ",.0f"),
+    ("ours_random_sps", "ours random SPS", ",.0f"),
+    ("brax_sps", "Brax SPS", ",.0f"), ("ours_over_brax", "ours/Brax", ".2f"),
+    ("ours_compile_s", "ours compile s", ".1f"), ("brax_compile_s", "Brax compile s", ".1f"),
+    ("ours_first_iter_s", "ours start->1st iter s", ".1f"),
+    ("brax_first_iter_s", "Brax start->1st iter s", ".1f"),
+    ("eval_steps", "eval at steps", ",.0f"), ("ours_eval_return", "ours return", ".1f"),
+    ("brax_eval_return", "Brax return", ".1f"), ("device", "card", None),
+]
+
+
+def summary_table(results: list[dict[str, Any]]) -> str:
+    header = "| " + " | ".join(c[1] for c in COLUMNS) + " |"
+    lines = [header, "|" + "---|" * len(COLUMNS)]
+    for r in results:
+        cells = [str(r.get(k, "-")) if spec is None else _fmt(r.get(k), spec)
+                 for k, _, spec in COLUMNS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -> None:
+    stem = "results_tiny" if tiny else "results"
+    (out_dir / f"{stem}.json").write_text(json.dumps(results, indent=1) + "\n")
+    devices = sorted({str(r.get("device")) for r in results if r.get("device")})
+    versions = results[0]["versions"] if results else {}
+    lines = [
+        "# Benchmark: raw env steps, our PPO, Brax's PPO" + (" (tiny CPU smoke test)"
+                                                           if tiny else ""),
+        "",
+        f"Produced by `python scripts/benchmark.py {'--tiny' if tiny else '--gpu'}` on "
+        f"{', '.join(devices) or '?'}, {results[0]['date'] if results else ''}; "
+        + ", ".join(f"{k} {v}" for k, v in versions.items()) + ".",
+        "",
+        "SPS: env steps per second, compile excluded, over whole training iterations (ours and",
+        "Brax: 327,680 transitions per iteration on the GPU rows, the same minibatches and",
+        "epochs). raw: `lax.scan` of the vmapped raw Brax `env.step`, random actions. ours: the",
+        "default `reset=\"random\"`; 'ours cached' the same with `reset=\"cached\"` (Brax's",
+        "behaviour). start->1st iter: from the worker process's launch (imports and compile",
+        "included) to the end of the first training iteration. Returns: mean first-episode",
+        "return of 128 envs (stochastic policy, as Brax's default eval) after the same steps.",
+        "",
+        summary_table(results),
+        "",
+    ]
+    for r in results:
+        notes = []
+        if r.get("profile_s_per_iter"):
+            p = r["profile_s_per_iter"]
+            notes.append("profile per iteration: " + ", ".join(
+                f"{k} {v * 1e3:.0f} ms" for k, v in p.items()))
+        if r.get("ours_over_raw") is not None and not tiny and r["env"] == "ant":
+            notes.append(f"ours/raw {r['ours_over_raw']:.2f} against the target 0.8 "
+                         + ("(met)" if r["ours_over_raw"] >= 0.8 else
+                            f"(missed by {0.8 - r['ours_over_raw']:.2f})"))
+        if r.get("ours_cached_over_raw") is not None:
+            notes.append(f"reset=\"cached\": ours/raw {r['ours_cached_over_raw']:.2f}"
+                         + (f", ours/Brax {r['ours_cached_over_brax']:.2f}"
+                            if r.get("ours_cached_over_brax") is not None else ""))
+        if r.get("ours_over_brax") is not None and not tiny:
+            notes.append(f"ours/Brax {r['ours_over_brax']:.2f} against the target 1.5")
+        if r.get("ours_first_over_brax_first") is not None and not tiny:
+            notes.append(f"start->1st iteration ours/Brax {r['ours_first_over_brax_first']:.2f}"
+                         " against the target 0.5")
+        if r.get("errors"):
+            notes.append("errors: " + "; ".join(r["errors"]))
+        if notes:
+            lines.append(f"- {r['env']}/{r['backend']}/{r['num_envs']}: " + "; ".join(notes))
+    (out_dir / ("RESULTS_tiny.md" if tiny else "RESULTS.md")).write_text("\n".join(lines)
+                                                                       + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--gpu", action="store_true", help="the full table (default)")
+    mode.add_argument("--tiny", "--cpu", action="store_true",
+                      help="toy sizes on inverted_pendulum (CPU smoke test)")
+    parser.add_argument("--mjx", action="store_true", help="--tiny: also the mjx backend")
+    parser.add_argument("--rows", default="", help="only these env/backend pairs, "
+                        "comma-separated, e.g. ant/mjx,ant/generalized")
+    parser.add_argument("--quick", action="store_true", help="no evals, short timings")
+    parser.add_argument("--no-brax", action="store_true", help="skip Brax's trainer")
+    parser.add_argument("--budget-s", type=float, default=None,
+                        help="deadline for the whole run (default 540 s; --tiny 1500 s)")
+    parser.add_argument("--out", default=str(ROOT / "benchmarks"))
+    # Worker mode (internal).
+    parser.add_argument("--worker", choices=("ours", "brax"), help=argparse.SUPPRESS)
+    parser.add_argument("--row", help=argparse.SUPPRESS)
+    parser.add_argument("--result", help=argparse.SUPPRESS)
+    parser.add_argument("--launched", type=float, help=argparse.SUPPRESS)
+    parser.add_argument("--budget-end", type=float, help=argparse.SUPPRESS)
+    parser.add_argument("--iterations", type=int, default=3, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.worker:
+        return run_worker(args)
+    if args.budget_s is None:
+        args.budget_s = 1500.0 if args.tiny else 540.0
+    return run_parent(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
