@@ -231,6 +231,16 @@ def _is_number(value: Any) -> bool:
             and math.isfinite(value))
 
 
+# What every Brax preset shares (see the comment above the Brax presets in PRESETS).
+_BRAX_COMMON: dict[str, Any] = dict(
+    reset="rollout", episode_length=1000, num_minibatches=32, gae_lambda=0.95,
+    learning_rate=3e-4, objective="clip", clip_eps=0.3, value_coef=0.5, max_grad_norm=0.0,
+    adam_eps=1e-8, anneal_lr=False, normalize_observations=True, normalize_rewards=False,
+    normalize_advantages=True, squash=True, init_log_std=-0.365,
+    policy_hidden=(32, 32, 32, 32), value_hidden=(256, 256, 256, 256, 256), activation="swish",
+)
+
+
 # Presets: named starting points; any field can still be overridden.
 PRESETS: dict[str, dict[str, Any]] = {
     # The paper's MuJoCo settings (Schulman et al. 2017, Table 3): one actor, horizon 2048,
@@ -279,83 +289,47 @@ PRESETS: dict[str, dict[str, Any]] = {
     # Ant: 4096 envs, batch 2048, 32 minibatches, unroll 5, 4 epochs: 2048*32/4096 = 16
     # unrolls of 5 -> 80 steps; 327,680 transitions, minibatches of 10,240.
     "brax_ant": dict(
-        env="brax/ant", reset="rollout",
-        episode_length=1000, num_envs=4096, unroll_length=80,
-        num_minibatches=32, num_epochs=4, total_steps=50_000_000, gamma=0.97,
-        gae_lambda=0.95, learning_rate=3e-4, entropy_coef=1e-2, reward_scaling=10.0,
-        objective="clip", clip_eps=0.3, value_coef=0.5, max_grad_norm=0.0, adam_eps=1e-8,
-        anneal_lr=False, normalize_observations=True, normalize_rewards=False,
-        normalize_advantages=True, squash=True, init_log_std=-0.365,
-        policy_hidden=(32, 32, 32, 32), value_hidden=(256, 256, 256, 256, 256),
-        activation="swish",
+        **_BRAX_COMMON,
+        env="brax/ant", num_envs=4096, unroll_length=80, num_epochs=4, total_steps=50_000_000,
+        gamma=0.97, entropy_coef=1e-2, reward_scaling=10.0,
     ),
     # HalfCheetah: 2048 envs, batch 512, 32 minibatches, unroll 20, 8 epochs, gamma 0.95,
     # entropy 1e-3, reward scaling 1: 512*32/2048 = 8 unrolls of 20 -> 160 steps.
     "brax_halfcheetah": dict(
-        env="brax/halfcheetah", reset="rollout",
-        episode_length=1000, num_envs=2048, unroll_length=160,
-        num_minibatches=32, num_epochs=8, total_steps=50_000_000, gamma=0.95,
-        gae_lambda=0.95, learning_rate=3e-4, entropy_coef=1e-3, reward_scaling=1.0,
-        objective="clip", clip_eps=0.3, value_coef=0.5, max_grad_norm=0.0, adam_eps=1e-8,
-        anneal_lr=False, normalize_observations=True, normalize_rewards=False,
-        normalize_advantages=True, squash=True, init_log_std=-0.365,
-        policy_hidden=(32, 32, 32, 32), value_hidden=(256, 256, 256, 256, 256),
-        activation="swish",
+        **_BRAX_COMMON,
+        env="brax/halfcheetah", num_envs=2048, unroll_length=160, num_epochs=8,
+        total_steps=50_000_000, gamma=0.95, entropy_coef=1e-3, reward_scaling=1.0,
     ),
     # Humanoid: 2048 envs, batch 1024, 32 minibatches, unroll 10, 8 epochs, gamma 0.97,
     # entropy 1e-3, reward scaling 0.1: 1024*32/2048 = 16 unrolls of 10 -> 160 steps.
     "brax_humanoid": dict(
-        env="brax/humanoid", reset="rollout",
-        episode_length=1000, num_envs=2048, unroll_length=160,
-        num_minibatches=32, num_epochs=8, total_steps=50_000_000, gamma=0.97,
-        gae_lambda=0.95, learning_rate=3e-4, entropy_coef=1e-3, reward_scaling=0.1,
-        objective="clip", clip_eps=0.3, value_coef=0.5, max_grad_norm=0.0, adam_eps=1e-8,
-        anneal_lr=False, normalize_observations=True, normalize_rewards=False,
-        normalize_advantages=True, squash=True, init_log_std=-0.365,
-        policy_hidden=(32, 32, 32, 32), value_hidden=(256, 256, 256, 256, 256),
-        activation="swish",
+        **_BRAX_COMMON,
+        env="brax/humanoid", num_envs=2048, unroll_length=160, num_epochs=8,
+        total_steps=50_000_000, gamma=0.97, entropy_coef=1e-3, reward_scaling=0.1,
     ),
     # The paper's tasks that Brax publishes PPO settings for (for Hopper and Walker2d the
     # notebook publishes SAC only, for Swimmer nothing). InvertedPendulum: 2048 envs, batch
     # 1024, 32 minibatches, unroll 5, 4 epochs, gamma 0.97, entropy 1e-2, reward scaling 10,
     # 2M steps: 1024*32/2048 = 16 unrolls of 5 -> 80 steps.
     "brax_inverted_pendulum": dict(
-        env="brax/inverted_pendulum", reset="rollout",
-        episode_length=1000, num_envs=2048, unroll_length=80,
-        num_minibatches=32, num_epochs=4, total_steps=2_000_000, gamma=0.97,
-        gae_lambda=0.95, learning_rate=3e-4, entropy_coef=1e-2, reward_scaling=10.0,
-        objective="clip", clip_eps=0.3, value_coef=0.5, max_grad_norm=0.0, adam_eps=1e-8,
-        anneal_lr=False, normalize_observations=True, normalize_rewards=False,
-        normalize_advantages=True, squash=True, init_log_std=-0.365,
-        policy_hidden=(32, 32, 32, 32), value_hidden=(256, 256, 256, 256, 256),
-        activation="swish",
+        **_BRAX_COMMON,
+        env="brax/inverted_pendulum", num_envs=2048, unroll_length=80, num_epochs=4,
+        total_steps=2_000_000, gamma=0.97, entropy_coef=1e-2, reward_scaling=10.0,
     ),
     # InvertedDoublePendulum: as InvertedPendulum, 20M steps.
     "brax_inverted_double_pendulum": dict(
-        env="brax/inverted_double_pendulum", reset="rollout",
-        episode_length=1000, num_envs=2048,
-        unroll_length=80, num_minibatches=32, num_epochs=4, total_steps=20_000_000,
-        gamma=0.97, gae_lambda=0.95, learning_rate=3e-4, entropy_coef=1e-2,
-        reward_scaling=10.0, objective="clip", clip_eps=0.3, value_coef=0.5,
-        max_grad_norm=0.0, adam_eps=1e-8, anneal_lr=False, normalize_observations=True,
-        normalize_rewards=False, normalize_advantages=True, squash=True,
-        init_log_std=-0.365, policy_hidden=(32, 32, 32, 32),
-        value_hidden=(256, 256, 256, 256, 256), activation="swish",
+        **_BRAX_COMMON,
+        env="brax/inverted_double_pendulum", num_envs=2048, unroll_length=80, num_epochs=4,
+        total_steps=20_000_000, gamma=0.97, entropy_coef=1e-2, reward_scaling=10.0,
     ),
     # Reacher: 2048 envs, batch 256, 32 minibatches, unroll 50, 8 epochs, gamma 0.95,
     # entropy 1e-3, reward scaling 5, 50M steps: 256*32/2048 = 4 unrolls of 50 -> 200
     # steps. Brax also repeats each action 4 times (action_repeat=4); we have no action
     # repeat, so here every policy step is one env step.
     "brax_reacher": dict(
-        env="brax/reacher", reset="rollout",
-        episode_length=1000, num_envs=2048, unroll_length=200,
-        num_minibatches=32, num_epochs=8, total_steps=50_000_000, gamma=0.95,
-        gae_lambda=0.95, learning_rate=3e-4, entropy_coef=1e-3, reward_scaling=5.0,
-        objective="clip", clip_eps=0.3, value_coef=0.5, max_grad_norm=0.0, adam_eps=1e-8,
-        anneal_lr=False, normalize_observations=True, normalize_rewards=False,
-        normalize_advantages=True, squash=True, init_log_std=-0.365,
-        policy_hidden=(32, 32, 32, 32), value_hidden=(256, 256, 256, 256, 256),
-        activation="swish",
+        **_BRAX_COMMON,
+        env="brax/reacher", num_envs=2048, unroll_length=200, num_epochs=8,
+        total_steps=50_000_000, gamma=0.95, entropy_coef=1e-3, reward_scaling=5.0,
     ),
 }
 
