@@ -2,6 +2,7 @@
 # `make test` (set up, then run the test suite). Both create .venv when it is missing.
 PYTHON ?= python3
 VENV := .venv
+OUT ?= runs/pendulum
 STAMP := $(VENV)/.installed
 
 .PHONY: setup train test lint
@@ -15,7 +16,7 @@ $(STAMP): pyproject.toml constraints.txt
 setup: $(STAMP)
 
 train: $(STAMP)
-	$(VENV)/bin/ppo-jax-train --env pendulum --preset pendulum --out runs/pendulum $(ARGS)
+	$(VENV)/bin/ppo-jax-train --preset pendulum --out $(OUT) $(ARGS)
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest $(ARGS)
