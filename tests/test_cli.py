@@ -254,3 +254,30 @@ def test_real_exit_codes_and_no_traceback(run_copy, tmp_path):
     assert done.returncode == 2
     assert "no readable checkpoint" in one_line_error(done.stderr)
     assert "Traceback" not in done.stderr + done.stdout
+
+
+def test_wandb_hook_is_optional_and_gets_every_row(capsys, tmp_path, monkeypatch):
+    import types
+
+    from ppo_jax import logging as log_lib
+
+    # Without the package: one line, nothing written.
+    monkeypatch.setattr(log_lib, "wandb_available", lambda: False)
+    out = tmp_path / "without"
+    code, _, err = run_cli(capsys, *TINY, "--wandb-project", "p", "--out", str(out))
+    assert code == 2 and "--wandb-project" in one_line_error(err) and not out.exists()
+
+    # With a stand-in package: every metric line reaches run.log, keyed by env step.
+    logged, finished = [], []
+    run = types.SimpleNamespace(log=lambda values, step: logged.append((step, values)),
+                                finish=lambda: finished.append(True))
+    fake = types.SimpleNamespace(init=lambda **kwargs: run)
+    monkeypatch.setitem(sys.modules, "wandb", fake)
+    monkeypatch.setattr(log_lib, "wandb_available", lambda: True)
+    out = tmp_path / "with"
+    code, _, _ = run_cli(capsys, *TINY, "--wandb-project", "p", "--out", str(out))
+    assert code == 0 and finished == [True]
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [step for step, _ in logged] == [row["step"] for row in rows]
+    for (_, values), row in zip(logged, rows, strict=True):
+        assert values["total_loss"] == row["total_loss"]

@@ -88,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="turn on JAX's NaN checking (slow; finds the operation)")
     run.add_argument("--no-tensorboard", action="store_true",
                      help="do not write TensorBoard event files")
+    run.add_argument("--wandb-project", metavar="NAME",
+                     help="also log to this Weights & Biases project (needs `pip install "
+                     "wandb`; off by default)")
     run.add_argument("--max-iterations", type=int,
                      help="stop with a checkpoint after this many iterations of this call")
 
@@ -114,7 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-_RUN_OPTIONS = ("out", "resume", "quiet", "debug_nans", "no_tensorboard", "max_iterations")
+_RUN_OPTIONS = ("out", "resume", "quiet", "debug_nans", "no_tensorboard", "max_iterations",
+                "wandb_project")
 
 
 def _field_of(message: str) -> str | None:
@@ -156,7 +160,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             quiet=options.get("quiet", False),
             tensorboard=not options.get("no_tensorboard", False),
             debug_nans=options.get("debug_nans", False),
-            max_iterations=options.get("max_iterations"))
+            max_iterations=options.get("max_iterations"),
+            wandb_project=options.get("wandb_project"))
     except (runner.RunError, ValueError) as error:
         if verbose:
             raise

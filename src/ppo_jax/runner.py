@@ -232,7 +232,8 @@ def _kept(checkpointer: checkpoint_lib.Checkpointer) -> str:
 def train_and_log(config: PPOConfig | None = None, out_dir: str | os.PathLike = "runs/run", *,
                   resume: bool = False, start_time: float | None = None,
                   quiet: bool = False, tensorboard: bool = True, debug_nans: bool = False,
-                  max_iterations: int | None = None) -> RunResult:
+                  max_iterations: int | None = None, wandb_project: str | None = None
+                  ) -> RunResult:
     """Trains `config` and writes the run folder (see DESIGN.md, "Files a run writes").
 
     SIGTERM and SIGINT (Ctrl-C) stop the run at the next iteration boundary with a
@@ -250,6 +251,8 @@ def train_and_log(config: PPOConfig | None = None, out_dir: str | os.PathLike = 
       debug_nans: turn on JAX's NaN checking (slow; pinpoints the operation).
       max_iterations: stop (with a checkpoint) after this many iterations of this call;
         for tests and staged runs.
+      wandb_project: also send every metric line to this Weights & Biases project (needs
+        the optional `wandb` package; off by default).
 
     Returns:
       A `RunResult`.
@@ -263,6 +266,9 @@ def train_and_log(config: PPOConfig | None = None, out_dir: str | os.PathLike = 
     if max_iterations is not None and (not isinstance(max_iterations, int)
                                        or max_iterations < 1):
         raise RunError(f"max_iterations: must be a positive integer, got {max_iterations!r}")
+    if wandb_project is not None and not log_lib.wandb_available():
+        raise RunError("wandb_project: the Weights & Biases hook needs the wandb package "
+                       "(pip install wandb)")
     config = _resolve_config(config, out_dir, resume)
     environments.make_base_env(config.env, config.backend)  # unknown env: fail before writing
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
@@ -279,14 +285,16 @@ def train_and_log(config: PPOConfig | None = None, out_dir: str | os.PathLike = 
         try:
             return _run(config, out_dir, checkpointer, stop, resume=resume,
                         start_time=start_time, quiet=quiet, tensorboard=tensorboard,
-                        debug_nans=debug_nans, max_iterations=max_iterations)
+                        debug_nans=debug_nans, max_iterations=max_iterations,
+                        wandb_project=wandb_project)
         finally:
             checkpointer.close()
 
 
 def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpointer,
          stop: list[str], *, resume: bool, start_time: float, quiet: bool, tensorboard: bool,
-         debug_nans: bool, max_iterations: int | None) -> RunResult:
+         debug_nans: bool, max_iterations: int | None, wandb_project: str | None
+         ) -> RunResult:
     """The body of `train_and_log`, once the folder and the checkpointer are in place."""
     # The fresh state is also the target of a restore: it gives the layout over devices.
     state, metadata = init(config, jax.random.PRNGKey(config.seed)), {}
@@ -304,12 +312,16 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
     metrics_log = (_open_metrics(os.path.join(out_dir, METRICS_FILE),
                                  int(metadata.get("metrics_offset", 0)))
                    if writer else log_lib.NullLog())
-    tb_log = None
+    # Extra destinations of every metric line, beside metrics.jsonl.
+    sinks: list[Any] = []
     if writer and tensorboard and log_lib.tensorboard_available():
         # On resume, TensorBoard hides the events a killed process wrote after the checkpoint.
-        tb_log = log_lib.TensorBoardLog(os.path.join(out_dir, TENSORBOARD_DIR),
-                                        purge_step=iteration * batch_size + 1 if resume
-                                        else None)
+        sinks.append(log_lib.TensorBoardLog(os.path.join(out_dir, TENSORBOARD_DIR),
+                                            purge_step=iteration * batch_size + 1 if resume
+                                            else None))
+    if writer and wandb_project is not None:
+        sinks.append(log_lib.WandbLog(wandb_project, config=config.to_dict(),
+                                      run_dir=out_dir))
     console = log_lib.Console(config.num_iterations * batch_size, quiet=quiet or not writer)
     window = _Window(metadata.get("window"))
     resume_hint = f"resume with: ppo-jax-train --resume {shlex.quote(out_dir)}"
@@ -394,8 +406,8 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
                     row["eval_return_std"] = float(np.std(returns))
                 row["compile_s"] = compile_s
                 metrics_log.write(row)
-                if tb_log is not None:
-                    tb_log.write(row)
+                for sink in sinks:
+                    sink.write(row)
                 console.update(row)
                 last_row = row
                 window = _Window()
@@ -410,8 +422,8 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
                 return result("interrupted", compile_s, last_eval, last_row)
     finally:
         metrics_log.close()
-        if tb_log is not None:
-            tb_log.close()
+        for sink in sinks:
+            sink.close()
     console.message(f"done: {iteration * batch_size:,} steps in {wall():.1f}s"
                     + (f", final return {last_row['episode_return']:.1f}"
                        if last_row and last_row.get("episode_return") is not None else ""))
