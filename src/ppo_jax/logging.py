@@ -172,7 +172,10 @@ class Console:
             self.stream.write(text + "\n")
         self.stream.flush()
 
-    def message(self, text: str) -> None:
+    def message(self, text: str, important: bool = False) -> None:
+        """A line of its own; under `quiet` only the important ones (how to resume)."""
+        if self.quiet and not important:
+            return
         if self._bar_open:
             self.stream.write("\n")
             self._bar_open = False

@@ -343,7 +343,8 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
     try:
         if iteration >= config.num_iterations:
             console.message(f"the run in {out_dir} is already finished "
-                            f"({iteration} iterations, {iteration * batch_size:,} steps)")
+                            f"({iteration} iterations, {iteration * batch_size:,} steps)",
+                            important=True)
             return result("finished", 0.0)
         update_step = make_update_step(config)
         if debug_nans:
@@ -359,7 +360,8 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
         if stop:  # asked to stop while compiling
             if iteration not in checkpointer.all_steps():
                 save()
-            console.message(f"stopped by {stop[0]} at iteration {iteration}; {resume_hint}")
+            console.message(f"stopped by {stop[0]} at iteration {iteration}; {resume_hint}",
+                            important=True)
             return result("interrupted", compile_s)
 
         last_row: dict[str, Any] | None = None
@@ -418,7 +420,7 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
                 reason = stop[0] if stop else f"max_iterations={max_iterations}"
                 console.message(f"stopped by {reason} at iteration {iteration} (step "
                                 f"{iteration * batch_size:,}); checkpoint saved; "
-                                f"{resume_hint}")
+                                f"{resume_hint}", important=True)
                 return result("interrupted", compile_s, last_eval, last_row)
     finally:
         metrics_log.close()
