@@ -11,7 +11,6 @@ and repeat; the figure is the median time per iteration outside compilation.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -23,6 +22,7 @@ import jax
 
 import ppo_jax
 from ppo_jax import runner
+from ppo_jax.logging import write_json
 
 
 def one_run(config: ppo_jax.PPOConfig, log_every: int, tensorboard: bool) -> float:
@@ -64,10 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         "overhead_every_iteration": every / silent - 1.0,
         "overhead_preset_rate": preset_rate / silent - 1.0,
     }
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w", encoding="utf-8") as f:
-        json.dump(report, f, indent=2)
-        f.write("\n")
+    write_json(args.out, report)
     for name, value in medians.items():
         print(f"{name:>45}: {value * 1e3:8.2f} ms per iteration")
     print(f"logging overhead: every iteration "

@@ -12,8 +12,6 @@ time per iteration.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import statistics
 import sys
 import time
@@ -22,6 +20,7 @@ import jax
 
 import ppo_jax
 from ppo_jax import sharding
+from ppo_jax.logging import write_json
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -36,14 +35,20 @@ def main(argv: list[str] | None = None) -> int:
                  if v is not None}
     config = ppo_jax.make_config(args.preset, devices=1, **overrides)
     state = ppo_jax.init(config, jax.random.PRNGKey(0))
+    mesh = sharding.make_mesh(1)
     variants = {
         "single-device path (no mesh)": ppo_jax.make_update_step(config),
-        "sharded path on a 1-device mesh": ppo_jax.make_update_step(
-            config, mesh=sharding.make_mesh(1)),
+        "sharded path on a 1-device mesh": ppo_jax.make_update_step(config, mesh=mesh),
     }
+    # Each variant starts from the state laid out as its own outputs are, so neither
+    # compiles again after the warm-up.
+    starts = {name: state for name in variants}
+    starts["sharded path on a 1-device mesh"] = jax.device_put(
+        state, sharding.state_shardings(state, mesh))
     states = {}
     for name, step in variants.items():  # compile and warm up
-        states[name], metrics = step(state)
+        states[name], metrics = step(starts[name])
+        states[name], metrics = step(states[name])
         jax.block_until_ready(metrics)
     times: dict[str, list[float]] = {name: [] for name in variants}
     for _ in range(args.calls):
@@ -61,10 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         "date": time.strftime("%Y-%m-%d"), "jax": jax.__version__, "calls": args.calls,
         "median_seconds_per_iteration": medians, "overhead": sharded / plain - 1.0,
     }
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w", encoding="utf-8") as f:
-        json.dump(report, f, indent=2)
-        f.write("\n")
+    write_json(args.out, report)
     for name, value in medians.items():
         print(f"{name:>32}: {value * 1e3:8.2f} ms per iteration")
     print(f"sharded-path overhead on one device: {report['overhead'] * 100:+.1f}% "

@@ -12,7 +12,6 @@ mean, std, min and max of the return and length, and writes them as JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
@@ -20,6 +19,7 @@ import jax
 
 from ppo_jax import environments, evaluate, runner
 from ppo_jax.checkpoint import CheckpointError
+from ppo_jax.logging import write_json
 from ppo_jax.policy import load_policy
 
 MODES = ("deterministic", "stochastic")
@@ -83,10 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(format_table(report))
     if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w", encoding="utf-8") as f:
-            json.dump(report, f, indent=2)
-            f.write("\n")
+        write_json(args.out, report)
         print(f"wrote {args.out}")
     return 0
 

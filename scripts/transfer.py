@@ -14,12 +14,12 @@ task with no native version.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
 from ppo_jax import runner, transfer
 from ppo_jax.checkpoint import CheckpointError
+from ppo_jax.logging import write_json
 from ppo_jax.policy import load_policy
 
 
@@ -47,10 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     report["run"] = os.path.abspath(args.run)
     print(transfer.format_table(report))
     if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w", encoding="utf-8") as f:
-            json.dump(report, f, indent=2)
-            f.write("\n")
+        write_json(args.out, report)
         print(f"wrote {args.out}")
     return 0
 

@@ -22,6 +22,18 @@ def _clean(value: Any) -> Any:
     return value
 
 
+def write_json(path: str | os.PathLike, data: Any, *, sort_keys: bool = False) -> None:
+    """Writes `data` as indented JSON, atomically (a temporary file renamed into place),
+    creating the folder when missing; a crash never leaves a half-written file."""
+    path = os.fspath(path)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(data, f, indent=2, sort_keys=sort_keys)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
 class MetricsLog:
     """Appends one JSON object per logged iteration to `path`."""
 

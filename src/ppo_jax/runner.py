@@ -113,14 +113,6 @@ def config_differences(saved: PPOConfig, given: PPOConfig) -> list[str]:
     return diffs
 
 
-def _write_json_atomic(path: str, data: Any) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(data, f, indent=2, sort_keys=True)
-        f.write("\n")
-    os.replace(tmp, path)
-
-
 def _warn(text: str) -> None:
     print(f"ppo-jax-train: {text}", file=sys.stderr, flush=True)
 
@@ -305,7 +297,7 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
     writer = jax.process_index() == 0
     # Written once the resume is known to work (it may change the fields a resume may).
     if writer:
-        _write_json_atomic(os.path.join(out_dir, CONFIG_FILE), config.to_dict())
+        log_lib.write_json(os.path.join(out_dir, CONFIG_FILE), config.to_dict(), sort_keys=True)
     iteration = int(metadata.get("iteration", 0))
     wall_offset = float(metadata.get("wall_s", 0.0))
     batch_size = config.batch_size
