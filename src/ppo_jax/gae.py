@@ -42,13 +42,7 @@ def gae(rewards: jax.Array, values: jax.Array, bootstrap_values: jax.Array,
     # The recursion is cut at every episode boundary, terminal or truncated.
     continues = (1.0 - jnp.maximum(terminations, truncations)) * gamma * lam
 
-    def backward(next_advantage, inputs):
-        delta, cont = inputs
-        advantage = delta + cont * next_advantage
-        return advantage, advantage
-
-    _, advantages = jax.lax.scan(backward, jnp.zeros_like(deltas[0]), (deltas, continues),
-                                 reverse=True)
+    advantages = _reverse_discounted_sum(deltas, continues)
     return advantages, advantages + values
 
 
@@ -63,14 +57,19 @@ def rewards_to_go(rewards: jax.Array, dones: jax.Array, *, gamma: float | jax.Ar
     _check_same_shape(rewards=rewards, dones=dones)
     continues = gamma * (1.0 - jnp.asarray(dones, rewards.dtype))
 
-    def backward(next_return, inputs):
-        reward, cont = inputs
-        ret = reward + cont * next_return
-        return ret, ret
+    return _reverse_discounted_sum(rewards, continues)
 
-    _, returns = jax.lax.scan(backward, jnp.zeros_like(rewards[0]), (rewards, continues),
-                              reverse=True)
-    return returns
+
+def _reverse_discounted_sum(x: jax.Array, continues: jax.Array) -> jax.Array:
+    """y_t = x_t + continues_t * y_{t+1} (y_T = 0), as a reverse scan over time."""
+
+    def backward(next_y, inputs):
+        x_t, continue_t = inputs
+        y_t = x_t + continue_t * next_y
+        return y_t, y_t
+
+    _, y = jax.lax.scan(backward, jnp.zeros_like(x[0]), (x, continues), reverse=True)
+    return y
 
 
 def _check_same_shape(**arrays: jax.Array) -> None:
