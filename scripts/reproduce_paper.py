@@ -35,8 +35,10 @@ The work is a list of jobs, one compiled program each: ``table1:<task>`` (33 lan
 under ``OUT/raw/`` as it finishes and reused by any later call with the same shapes
 (``--resume DIR`` also reads ``DIR/raw``), so the GPU work can be split over several commands,
 and ``--time-budget`` starts no job whose estimate would pass it. ``--workers N`` runs the
-jobs in N child processes, child i alone on GPU i, longest estimate first. The tables are
-built from whatever tasks are finished.
+jobs in N child processes that take them, longest estimate first, from one shared list;
+child i runs on GPU i mod ``--gpus`` (default: one GPU per child), so several children can
+share one GPU and hide each other's compiles. The tables are built from whatever tasks are
+finished; ``elapsed_s`` in them counts concurrent jobs' time once.
 
     python scripts/reproduce_paper.py --toy                          # CPU test size
     python scripts/reproduce_paper.py --dry-run [--workers 8]        # GPU time estimate
@@ -480,7 +482,7 @@ def estimate_seconds(args: argparse.Namespace, job: Job) -> float | None:
 def run_job(args: argparse.Namespace, job: Job) -> dict[str, Any]:
     """Compiles and runs one job on this process's device; returns its results."""
     spec = make_spec(args, job.task)
-    start = time.perf_counter()
+    start, started_at = time.perf_counter(), time.time()
     if job.kind == "random":
         returns = random_policy_returns(task_config(spec), jax.random.PRNGKey(12345),
                                         args.random_episodes)
@@ -498,7 +500,7 @@ def run_job(args: argparse.Namespace, job: Job) -> dict[str, Any]:
         data = lanes_result(spec, config, [job.algorithm], result, args.last_episodes,
                             args.curve_points)
     return {"spec": job_spec(args, job), **data, "wall_s": time.perf_counter() - start,
-            "device": device_name()}
+            "started_at": started_at, "ended_at": time.time(), "device": device_name()}
 
 
 def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
@@ -514,6 +516,8 @@ def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
                   "--time-budget", flush=True)
             skipped.append(job)
             continue
+        if not _claim(args, job):
+            continue  # another worker has it
         note = f" (estimate on an H100: {estimate:.0f} s)" if estimate else ""
         print(f"[{job}] running{note} ...", flush=True)
         data = run_job(args, job)
@@ -547,36 +551,89 @@ def planned_jobs(args: argparse.Namespace, cache: Cache) -> list[Job]:
 
 def assign_workers(args: argparse.Namespace, jobs: list[Job], workers: int
                    ) -> list[list[Job]]:
-    """Longest-estimate-first onto the least-loaded worker (one GPU each)."""
+    """Longest-estimate-first onto the least-loaded worker: the plan `--dry-run` prints.
+
+    The real run hands jobs out dynamically (`_claim`), so this is its expected outcome when
+    the estimates hold."""
     loads = [0.0] * workers
     queues: list[list[Job]] = [[] for _ in range(workers)]
-    by_length = sorted(jobs, key=lambda job: -(estimate_seconds(args, job) or 10.0))
-    for job in by_length:
+    for job in _longest_first(args, jobs):
         worker = int(np.argmin(loads))
         queues[worker].append(job)
         loads[worker] += estimate_seconds(args, job) or 10.0
     return [queue for queue in queues if queue]
 
 
+def _longest_first(args: argparse.Namespace, jobs: list[Job]) -> list[Job]:
+    return sorted(jobs, key=lambda job: -(estimate_seconds(args, job) or 10.0))
+
+
+def _claim(args: argparse.Namespace, job: Job) -> bool:
+    """Takes `job` for this worker (an exclusive claim file); True without --workers."""
+    if args.claim_dir is None:
+        return True
+    try:
+        os.close(os.open(pathlib.Path(args.claim_dir) / _slug(job.cache_name),
+                         os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        return False
+    return True
+
+
+def worker_environment(index: int, workers: int, gpus: int) -> dict[str, str]:
+    """Child `index`'s GPU (index mod `gpus`) and, where children share a GPU, its share of
+    the GPU memory (JAX would otherwise preallocate 75% of it in each)."""
+    env = {"CUDA_VISIBLE_DEVICES": str(index % gpus)}
+    sharing = math.ceil(workers / gpus)
+    if sharing > 1:
+        env["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.9 / sharing:.2f}"
+    return env
+
+
 def run_workers(args: argparse.Namespace, cache: Cache, jobs: list[Job]) -> None:
-    """Runs the jobs in `--workers` child processes, child i on GPU i only."""
+    """Runs the jobs in `--workers` child processes spread over `--gpus` GPUs.
+
+    Every child walks the same longest-first list and takes each job not yet claimed, so a
+    child that finishes early takes the next job; children on one GPU overlap one's compile
+    and host work with another's GPU work.
+    """
     todo = [job for job in jobs if cache.load(job.cache_name, job_spec(args, job)) is None]
-    queues = assign_workers(args, todo, args.workers)
-    logs = args.out / "logs"
+    workers = min(args.workers, len(todo))
+    gpus = args.gpus or args.workers
+    logs, claims = args.out / "logs", args.out / "claims"
     logs.mkdir(exist_ok=True)
+    for stale in claims.glob("*") if claims.exists() else []:
+        stale.unlink()
+    claims.mkdir(exist_ok=True)
+    queue = ",".join(map(str, _longest_first(args, todo)))
     children = []
-    for index, queue in enumerate(queues):
+    for index in range(workers):
         argv = [sys.executable, str(pathlib.Path(__file__).resolve()), *args.argv,
-                "--workers", "0", "--jobs", ",".join(map(str, queue))]
-        env = {**os.environ, "CUDA_VISIBLE_DEVICES": str(index)}
+                "--workers", "0", "--jobs", queue, "--claim-dir", str(claims)]
+        extra = worker_environment(index, args.workers, gpus)
         log = (logs / f"worker{index}.log").open("w")
-        print(f"worker {index}: {', '.join(map(str, queue))}", flush=True)
-        children.append((subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT),
-                         log))
+        print(f"worker {index} on GPU {extra['CUDA_VISIBLE_DEVICES']}: takes jobs from "
+              f"{queue}", flush=True)
+        children.append((subprocess.Popen(argv, env={**os.environ, **extra}, stdout=log,
+                                          stderr=subprocess.STDOUT), log))
     for index, (child, log) in enumerate(children):
         code = child.wait()
         log.close()
         print(f"worker {index} exited {code}; log {logs / f'worker{index}.log'}", flush=True)
+
+
+def elapsed_seconds(jobs: list[dict[str, Any]]) -> float | None:
+    """Wall time covered by the jobs' [started_at, ended_at] intervals, overlaps counted
+    once (None when a job lacks them): concurrent workers' time is not summed."""
+    spans = sorted((job["started_at"], job["ended_at"]) for job in jobs
+                   if "started_at" in job and "ended_at" in job)
+    if len(spans) < len(jobs):
+        return None
+    total, end = 0.0, -math.inf
+    for start, stop in spans:
+        total += max(0.0, stop - max(start, end))
+        end = max(end, stop)
+    return total
 
 
 # ----------------------------------------------------------------------------- results
@@ -588,7 +645,8 @@ def collect_table1(args: argparse.Namespace, cache: Cache) -> dict[str, dict[str
         data = cache.load(Job("table1", task).cache_name, job_spec(args, Job("table1", task)))
         random = cache.load(Job("random", task).cache_name, job_spec(args, Job("random", task)))
         if data is not None and random is not None:
-            tasks[task] = {**data, "random": random["score"], "random_wall_s": random["wall_s"]}
+            tasks[task] = {**data, "random": random["score"], "random_wall_s": random["wall_s"],
+                           "random_job": random}
     return tasks
 
 
@@ -717,6 +775,8 @@ def write_table1(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
         "normalized_per_task": normalized,
         "random_scores": random_scores,
         "wall_s": float(sum(info["wall_s"] for info in task_info.values())),
+        "elapsed_s": elapsed_seconds([job for d in tasks.values()
+                                      for job in (d, d["random_job"])]),
         "device": ", ".join(devices),
         "tasks": task_info,
         "steps": any_task["env_steps_per_run"],
@@ -741,6 +801,10 @@ def write_table1(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
             "normalized": "per task (score - random) / (best setting's mean - random); "
                           "averaged over every task and seed",
             "wall_s": "sum over tasks of compile + run + random-policy seconds",
+            "elapsed_s": "wall-clock time during which at least one of these jobs ran "
+                         "(concurrent workers counted once; the gaps between staged "
+                         "calls and process start-up not counted); null for results saved "
+                         "without job times",
         },
         "caveat": CAVEAT,
     }
@@ -749,6 +813,12 @@ def write_table1(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
     (out / "table1_curves.json").write_text(json.dumps(curves, allow_nan=True))
     (out / "table1.md").write_text(_table1_markdown(result))
     return result
+
+
+def _elapsed_text(elapsed: float | None) -> str:
+    if elapsed is None:
+        return "elapsed time not recorded"
+    return f"{elapsed:.0f} s ({elapsed / 60:.1f} min) elapsed with concurrent jobs counted once"
 
 
 def _short(task: str) -> str:
@@ -763,7 +833,7 @@ def _table1_markdown(result: dict[str, Any]) -> str:
     lines += [f"{len(tasks)} tasks x {len(result['seeds'])} seeds, "
               f"{result['steps']:,} env steps a run; device {result['device']}; "
               f"wall time {result['wall_s']:.0f} s (compile + run + random policy, summed "
-              "over tasks). " + CAVEAT, "",
+              f"over tasks; {_elapsed_text(result['elapsed_s'])}). " + CAVEAT, "",
               "## Average normalised score (random = 0, best setting = 1)", "",
               "| setting | ours | paper | our rank |", "|---|---|---|---|"]
     for name, score in result["scores"].items():
@@ -844,6 +914,8 @@ def write_compare(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
         "wall_s": float(sum(a["wall_s"] for d in tasks.values()
                             for name, a in d["algorithms"].items()
                             if "source" not in a)),
+        "elapsed_s": elapsed_seconds([a for d in tasks.values()
+                                      for a in d["algorithms"].values() if "source" not in a]),
         "device": ", ".join(devices),
         "missing": [t for t in args.tasks if t not in tasks],
         "process_wall_s": time.perf_counter() - process_start,
@@ -878,7 +950,8 @@ def _compare_markdown(result: dict[str, Any]) -> str:
     lines += ["", "## Agreement with the paper", ""]
     lines += [f"- {line}" for line in result["verdict"]["text"]]
     lines += ["", f"Device {result['device']}; wall time {result['wall_s']:.0f} s of own runs "
-              "(PPO reused from Table 1 where marked in compare.json).", "",
+              f"summed ({_elapsed_text(result['elapsed_s'])}; PPO reused from Table 1 where "
+              "marked in compare.json).", "",
               "![Figure 3](figure3.png)", ""]
     return "\n".join(lines)
 
@@ -976,8 +1049,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--dry-run", action="store_true",
                         help="print the plan and the GPU time estimate, run nothing")
     parser.add_argument("--workers", type=int, default=1, help="run the jobs in this many "
-                        "child processes, child i on GPU i (CUDA_VISIBLE_DEVICES=i), longest "
-                        "estimate first, then write the tables here")
+                        "child processes that take jobs longest-estimate first from one "
+                        "shared list, then write the tables here")
+    parser.add_argument("--gpus", type=int, help="GPUs the workers share: child i runs on GPU "
+                        "i mod this (CUDA_VISIBLE_DEVICES); default one GPU per worker. "
+                        "Several workers on one GPU overlap compiles and latency-bound steps")
+    parser.add_argument("--claim-dir", help=argparse.SUPPRESS)  # a worker's job claims
     parser.add_argument("--report-only", action="store_true", help="run nothing: write the "
                         "tables from the finished jobs in OUT/raw (and --resume dirs)")
     parser.add_argument("--jobs", type=_list, help=argparse.SUPPRESS)  # a worker's queue
@@ -1006,6 +1083,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.horizon % args.num_envs or args.horizon % args.minibatch_size:
         parser.error(f"--horizon {args.horizon} must divide by --num-envs {args.num_envs} "
                      f"and --minibatch-size {args.minibatch_size}")
+    if args.gpus is not None and args.gpus <= 0:
+        parser.error("--gpus: must be positive")
     for name in ("seeds", "steps", "num_envs", "random_episodes", "last_episodes",
                  "curve_points"):
         if getattr(args, name) <= 0:
@@ -1040,7 +1119,8 @@ def print_estimate(args: argparse.Namespace, jobs: list[Job]) -> float:
         longest = max(sum(estimate_seconds(args, j) or 10.0 for j in q) for q in queues)
         for index, queue in enumerate(queues):
             print(f"  worker {index}: {', '.join(map(str, queue))}")
-        print(f"{f'longest of {len(queues)} workers (one GPU each)':<69} {longest:>8.0f}  "
+        print(f"{f'longest of {len(queues)} workers (if each had its own GPU)':<69} "
+              f"{longest:>8.0f}  "
               f"(~{longest / 60:.1f} min)")
     print(f"(env rates of issue 4 at 2112 envs; assumed: SGD step {EST_SGD_STEP_S * 1e3:.2f} ms,"
           f" compile {EST_COMPILE_S:.0f} s)")
@@ -1056,7 +1136,8 @@ def print_summary(table1: dict[str, Any] | None, compare: dict[str, Any] | None)
             print(f"  {task:<31} {info['backend'] or 'own':<12} wall {info['wall_s']:6.1f} s "
                   f"(compile {info['compile_s']:.1f}, run {info['run_s']:.1f}) "
                   f"{info['device']}")
-        print(f"  total wall {table1['wall_s']:.0f} s (sum over tasks) on {table1['device']}")
+        print(f"  total wall {table1['wall_s']:.0f} s (sum over tasks; "
+              f"{_elapsed_text(table1['elapsed_s'])}) on {table1['device']}")
         print("  " + "\n  ".join(table1["verdict"]["text"]))
     if compare is not None:
         print("\nComparison (mean score over seeds)")

@@ -232,6 +232,32 @@ def test_workers_get_the_longest_jobs_first():
     assert max(loads) < 1.3 * sum(loads) / len(loads) + 1  # roughly balanced
 
 
+def test_workers_claim_each_job_once(tmp_path):
+    args = repro.parse_args(["--out", str(tmp_path)])
+    args.claim_dir = str(tmp_path)
+    job = repro.Job("table1", "brax/hopper")
+    assert repro._claim(args, job) and not repro._claim(args, job)
+    assert repro._claim(args, repro.Job("random", "brax/hopper"))
+    args.claim_dir = None  # no --workers: every job is this process's
+    assert repro._claim(args, job)
+
+
+def test_workers_share_gpus_and_split_their_memory():
+    assert repro.worker_environment(3, 8, 8) == {"CUDA_VISIBLE_DEVICES": "3"}
+    shared = [repro.worker_environment(i, 3, 1) for i in range(3)]
+    assert {env["CUDA_VISIBLE_DEVICES"] for env in shared} == {"0"}
+    assert shared[0]["XLA_PYTHON_CLIENT_MEM_FRACTION"] == "0.30"
+    assert repro.worker_environment(5, 4, 2)["CUDA_VISIBLE_DEVICES"] == "1"
+
+
+def test_elapsed_counts_overlapping_jobs_once():
+    jobs = [{"started_at": 0.0, "ended_at": 10.0}, {"started_at": 5.0, "ended_at": 12.0},
+            {"started_at": 20.0, "ended_at": 21.0}, {"started_at": 6.0, "ended_at": 7.0}]
+    assert repro.elapsed_seconds(jobs) == pytest.approx(13.0)
+    assert repro.elapsed_seconds(jobs + [{"wall_s": 3.0}]) is None  # saved without times
+    assert repro.elapsed_seconds([]) == 0.0
+
+
 # ---------------------------------------------------------------------------------------
 # Toy-size runs of both experiments (2 of our tasks, 2 settings, 2 seeds, 4096 steps), in a
 # subprocess so that the script sets its XLA flags before JAX starts.
@@ -308,8 +334,8 @@ def test_toy_workers_run_only_the_missing_jobs(toy_out, tmp_path):
                              str(tmp_path)], cwd=ROOT, env=env, capture_output=True,
                             text=True, timeout=120)
     assert result.returncode == 0, result.stdout + result.stderr
-    assert "worker 0: random:point_reach" in result.stdout
-    assert "worker 1" not in result.stdout
+    assert "worker 0 on GPU 0: takes jobs from random:point_reach" in result.stdout
+    assert "worker 1" not in result.stdout  # one job: one worker
     assert "[random:point_reach] done" in (tmp_path / "logs" / "worker0.log").read_text()
     table = json.loads((tmp_path / "table1.json").read_text())
     before = json.loads((toy_out / "table1.json").read_text())
