@@ -19,6 +19,9 @@ OBJECTIVES = ("pg", "cpi", "clip", "kl", "clip_kl")
 RESETS = ("random", "rollout", "cached")
 ACTIVATIONS = ("tanh", "relu", "elu", "silu", "swish")
 BACKENDS = ("generalized", "mjx", "positional", "spring")
+POLICY_STDS = ("fixed", "state")
+KERNEL_INITS = ("orthogonal", "lecun_uniform")
+ENTROPY_ESTIMATES = ("gaussian", "sample")
 
 
 def _field(default: Any, help: str, **kwargs: Any) -> Any:
@@ -103,7 +106,20 @@ class PPOConfig:
     activation: str = _field("tanh", "hidden activation: tanh, relu, elu, silu, swish")
     squash: bool = _field(False, "tanh-squashed Gaussian policy (log-prob corrected); "
                           "otherwise a plain Gaussian whose actions are clipped to the range")
-    init_log_std: float = _field(0.0, "initial state-independent log std")
+    init_log_std: float = _field(0.0, "initial log std (of every state, for policy_std="
+                                 "'state')")
+    policy_std: str = _field("fixed", "Gaussian std: 'fixed' is a learned state-independent "
+                             "log std; 'state' is a second policy head, std = softplus(raw) "
+                             "+ min_std (Brax's)")
+    min_std: float = _field(0.001, "lower bound of the std of policy_std='state'")
+    kernel_init: str = _field("orthogonal", "weight initialisation: 'orthogonal' (gain "
+                              "sqrt(2) hidden, 0.01 policy head, 1 value head) or "
+                              "'lecun_uniform' for every layer (Brax's)")
+    entropy_estimate: str = _field("gaussian", "entropy bonus: 'gaussian' is the closed-form "
+                                   "entropy of the pre-squash Gaussian; 'sample' adds the tanh "
+                                   "log-det-Jacobian at one reparameterised sample, an estimate "
+                                   "of the squashed policy's entropy (Brax's; same as "
+                                   "'gaussian' without squash)")
     # Run.
     seed: int = _field(0, "random seed")
     devices: int | None = _field(None, "devices to spread the environments over; "
@@ -177,9 +193,11 @@ def validate(config: PPOConfig) -> None:
     c = config
     _check(c.objective in OBJECTIVES, "objective",
            f"unknown objective {c.objective!r}; choose one of: {', '.join(OBJECTIVES)}")
-    _check(c.reset in RESETS, "reset", f"got {c.reset!r}; choose one of: {', '.join(RESETS)}")
-    _check(c.activation in ACTIVATIONS, "activation",
-           f"got {c.activation!r}; choose one of: {', '.join(ACTIVATIONS)}")
+    for name, choices in (("reset", RESETS), ("activation", ACTIVATIONS),
+                          ("policy_std", POLICY_STDS), ("kernel_init", KERNEL_INITS),
+                          ("entropy_estimate", ENTROPY_ESTIMATES)):
+        value = getattr(c, name)
+        _check(value in choices, name, f"got {value!r}; choose one of: {', '.join(choices)}")
     _check(c.backend is None or c.backend in BACKENDS, "backend",
            f"got {c.backend!r}; choose one of: {', '.join(BACKENDS)}")
     _check(isinstance(c.env, str) and bool(c.env), "env", "must be a non-empty name")
@@ -217,6 +235,12 @@ def validate(config: PPOConfig) -> None:
     _check(_is_number(c.max_grad_norm), "max_grad_norm", f"must be a number, got "
            f"{c.max_grad_norm!r}")
     _check(_is_number(c.init_log_std), "init_log_std", "must be a finite number")
+    _check(_is_number(c.min_std) and c.min_std > 0, "min_std",
+           f"must be positive, got {c.min_std!r}")
+    if c.policy_std == "state":
+        _check(c.init_log_std > math.log(c.min_std), "init_log_std",
+               f"the initial std exp({c.init_log_std!r}) must exceed min_std = "
+               f"{c.min_std!r} with policy_std='state'")
     if c.kl_target is not None:
         _check(_is_number(c.kl_target) and c.kl_target > 0, "kl_target",
                f"must be positive or None, got {c.kl_target!r}")
@@ -236,8 +260,10 @@ _BRAX_COMMON: dict[str, Any] = dict(
     reset="rollout", episode_length=1000, num_minibatches=32, gae_lambda=0.95,
     learning_rate=3e-4, objective="clip", clip_eps=0.3, value_coef=0.5, max_grad_norm=0.0,
     adam_eps=1e-8, anneal_lr=False, normalize_observations=True, normalize_rewards=False,
-    normalize_advantages=True, squash=True, init_log_std=-0.365,
-    policy_hidden=(32, 32, 32, 32), value_hidden=(256, 256, 256, 256, 256), activation="swish",
+    normalize_advantages=True, squash=True, policy_std="state", min_std=0.001,
+    init_log_std=math.log(math.log(2.0) + 0.001), kernel_init="lecun_uniform",
+    entropy_estimate="sample", policy_hidden=(32, 32, 32, 32),
+    value_hidden=(256, 256, 256, 256, 256), activation="swish",
 )
 
 
@@ -276,8 +302,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     # coefficient 0.5, no gradient clipping (max_grad_norm=None there, 0 here), Adam eps
     # 1e-8, advantages normalised, observations normalised, rewards only multiplied by
     # reward_scaling; networks of brax.training.agents.ppo.networks: policy (32,)*4, value
-    # (256,)*5, swish, tanh-squashed Gaussian. Brax's std is state-dependent, softplus(x) +
-    # 0.001; init_log_std -0.365 = log(softplus(0) + 0.001) starts ours at the same std.
+    # (256,)*5, swish, lecun_uniform kernels in every layer, zero biases; a tanh-squashed
+    # Gaussian whose std is a second head, softplus(raw) + 0.001 (policy_std="state",
+    # init_log_std = log(softplus(0) + 0.001): the head's bias starts at 0, as Brax's);
+    # the entropy bonus is Brax's one-sample estimate of the squashed entropy.
     #
     # Shapes. One Brax update collects batch_size * num_minibatches / num_envs unrolls of
     # unroll_length steps in every env (GAE within each unroll), then runs

@@ -124,7 +124,14 @@ def ppo_loss(params: Any, minibatch: Minibatch, hyper: Any, beta: jax.Array, *,
     v_loss = value_loss(values, minibatch.returns,
                         minibatch.values if config.clip_value else None,
                         hyper.value_clip_eps if config.clip_value else None)
-    entropy = jnp.mean(distributions.entropy(log_std))
+    entropy_sample = None
+    if config.squash and config.entropy_estimate == "sample":
+        # A sample of the current policy, reparameterised with the noise that drew the
+        # stored action: no key needed, and the gradient flows through mean and std.
+        noise = distributions.noise(minibatch.raw_actions, minibatch.old_means,
+                                    minibatch.old_log_stds)
+        entropy_sample = distributions.sample_from_noise(noise, mean, log_std)
+    entropy = jnp.mean(distributions.entropy(log_std, entropy_sample))
     total = pi_loss + hyper.value_coef * v_loss - hyper.entropy_coef * entropy
 
     log_ratio = log_prob - minibatch.log_probs
@@ -138,5 +145,6 @@ def ppo_loss(params: Any, minibatch: Minibatch, hyper: Any, beta: jax.Array, *,
         "kl": jnp.mean(kl),
         "clip_fraction": jnp.mean((jnp.abs(ratio - 1.0) > hyper.clip_eps).astype(jnp.float32)),
         "ratio_mean": jnp.mean(ratio),
+        "policy_std": jnp.mean(jnp.exp(log_std)),
     }
     return total, metrics

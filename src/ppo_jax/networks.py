@@ -1,12 +1,16 @@
 """Actor and critic: separate flax.linen MLPs, as in the paper (no parameter sharing).
 
-The policy maps an observation to the mean of a diagonal Gaussian; its log std is a learned,
-state-independent vector. Weights use orthogonal initialisation: gain sqrt(2) for hidden
-layers, 0.01 for the policy head (so the initial mean is near zero) and 1 for the value head.
+The policy maps an observation to a diagonal Gaussian `(mean, log_std)`. Its std is either a
+learned state-independent vector (`std="fixed"`, the paper's) or a second output head,
+`std = softplus(raw) + min_std` (`std="state"`, Brax's), whose head bias starts at the value
+that gives `exp(init_log_std)` in every state. Weights use orthogonal initialisation (gain
+sqrt(2) for hidden layers, 0.01 for the policy head, so the initial mean is near zero, and 1
+for the value head) or, as Brax, lecun_uniform for every layer; biases start at zero.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
@@ -19,36 +23,70 @@ ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
 }
 
 
+def _kernel_init(name: str, scale: float) -> Callable[..., jax.Array]:
+    """orthogonal(scale), or lecun_uniform (which ignores `scale`)."""
+    if name == "lecun_uniform":
+        return nn.initializers.lecun_uniform()
+    return nn.initializers.orthogonal(scale)
+
+
 class MLP(nn.Module):
-    """Dense layers with an activation between them and a linear output layer."""
+    """Dense layers with an activation between them and a linear output layer.
+
+    `out_bias`, when given, is the initial bias of the output layer (one value per output).
+    """
 
     hidden: Sequence[int]
     out_dim: int
     activation: str = "tanh"
     out_scale: float = 1.0
+    kernel_init: str = "orthogonal"
+    out_bias: tuple[float, ...] | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         act = ACTIVATIONS[self.activation]
         for size in self.hidden:
-            x = act(nn.Dense(size, kernel_init=nn.initializers.orthogonal(jnp.sqrt(2.0)))(x))
-        return nn.Dense(self.out_dim, kernel_init=nn.initializers.orthogonal(self.out_scale))(x)
+            x = act(nn.Dense(size, kernel_init=_kernel_init(self.kernel_init, math.sqrt(2.0)))(x))
+        bias_init = (nn.initializers.zeros_init() if self.out_bias is None
+                     else nn.initializers.constant(jnp.asarray(self.out_bias)))
+        return nn.Dense(self.out_dim, kernel_init=_kernel_init(self.kernel_init, self.out_scale),
+                        bias_init=bias_init)(x)
+
+
+def softplus_inverse(y: float) -> float:
+    """x with softplus(x) = y > 0: log(expm1(y))."""
+    return math.log(math.expm1(y))
 
 
 class GaussianPolicy(nn.Module):
-    """obs [..., obs_dim] -> (mean [..., action_dim], log_std [action_dim])."""
+    """obs [..., obs_dim] -> (mean [..., action_dim], log_std).
+
+    `log_std` is `[action_dim]` for `std="fixed"` and `[..., action_dim]` for `std="state"`.
+    """
 
     action_dim: int
     hidden: Sequence[int] = (64, 64)
     activation: str = "tanh"
     init_log_std: float = 0.0
+    std: str = "fixed"
+    min_std: float = 0.001
+    kernel_init: str = "orthogonal"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        mean = MLP(self.hidden, self.action_dim, self.activation, out_scale=0.01)(obs)
-        log_std = self.param("log_std", nn.initializers.constant(self.init_log_std),
-                             (self.action_dim,))
-        return mean, log_std
+        if self.std == "fixed":
+            mean = MLP(self.hidden, self.action_dim, self.activation, 0.01,
+                       self.kernel_init)(obs)
+            log_std = self.param("log_std", nn.initializers.constant(self.init_log_std),
+                                 (self.action_dim,))
+            return mean, log_std
+        raw_start = softplus_inverse(math.exp(self.init_log_std) - self.min_std)
+        out_bias = (0.0,) * self.action_dim + (raw_start,) * self.action_dim
+        out = MLP(self.hidden, 2 * self.action_dim, self.activation, 0.01, self.kernel_init,
+                  out_bias)(obs)
+        mean, raw_std = jnp.split(out, 2, axis=-1)
+        return mean, jnp.log(jax.nn.softplus(raw_std) + self.min_std)
 
 
 class ValueNetwork(nn.Module):
@@ -56,10 +94,11 @@ class ValueNetwork(nn.Module):
 
     hidden: Sequence[int] = (64, 64)
     activation: str = "tanh"
+    kernel_init: str = "orthogonal"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
-        return MLP(self.hidden, 1, self.activation, out_scale=1.0)(obs)[..., 0]
+        return MLP(self.hidden, 1, self.activation, 1.0, self.kernel_init)(obs)[..., 0]
 
 
 class Params(NamedTuple):
@@ -85,6 +124,7 @@ def make_networks(config: Any, action_dim: int) -> Networks:
     """Builds the policy and value modules a `PPOConfig` describes."""
     return Networks(
         policy=GaussianPolicy(action_dim, tuple(config.policy_hidden), config.activation,
-                              config.init_log_std),
-        value=ValueNetwork(tuple(config.value_hidden), config.activation),
+                              config.init_log_std, config.policy_std, config.min_std,
+                              config.kernel_init),
+        value=ValueNetwork(tuple(config.value_hidden), config.activation, config.kernel_init),
     )
