@@ -75,6 +75,27 @@ DRIVER = textwrap.dedent("""
     result["sweep_diff"] = float(np.max(np.abs(np.asarray(plain["total_loss"])
                                                - np.asarray(spread["total_loss"]))))
     result["sweep_sharding"] = str(spread["total_loss"].sharding)
+
+    # 5. init on several devices compiles its initialiser once per config.
+    import logging
+    compiles = []
+
+    class Counter(logging.Handler):
+        def emit(self, record):
+            if record.getMessage().startswith("Compiling"):
+                compiles.append(record.getMessage())
+
+    counter = Counter()
+    logging.getLogger("jax").addHandler(counter)
+    counts = []
+    with jax.log_compiles():
+        for config in (small.replace(devices=4, seed=9), small.replace(devices=4, seed=9),
+                       small.replace(devices=4, num_envs=12, num_minibatches=3)):
+            before = len(compiles)
+            jax.block_until_ready(ppo_jax.init(config, jax.random.PRNGKey(1)))
+            counts.append(len(compiles) - before)
+    logging.getLogger("jax").removeHandler(counter)
+    result["init_compiles"] = counts
     print("RESULT " + json.dumps(result))
 """)
 
@@ -115,3 +136,9 @@ def test_checkpoint_resume_on_four_devices_is_exact(four_devices):
 def test_sweep_laid_across_devices(four_devices):
     assert four_devices["sweep_diff"] <= 1e-5
     assert "devices" in four_devices["sweep_sharding"]
+
+
+def test_repeated_init_on_four_devices_compiles_once(four_devices):
+    first, again, other = four_devices["init_compiles"]
+    assert first >= 1 and other >= 1  # the counter sees compiles: a new config compiles
+    assert again == 0

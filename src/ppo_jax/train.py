@@ -104,8 +104,15 @@ def init(config: PPOConfig, key: jax.Array, hyper: Hyperparams | None = None) ->
     mesh = sharding.resolve_mesh(config)
     if mesh is None:
         return _init_state(config, key, hyper)
+    return _sharded_initializer(config, mesh)(key, hyper)
+
+
+@functools.lru_cache(maxsize=32)
+def _sharded_initializer(config: PPOConfig, mesh: Mesh) -> Any:
+    """The jitted `(key, hyper) -> TrainState` laid out for `mesh`; one per (config, mesh),
+    so repeated `init`s with the same config reuse its compile."""
     shardings = _state_shardings(config, mesh)
-    return jax.jit(functools.partial(_init_state, config), out_shardings=shardings)(key, hyper)
+    return jax.jit(functools.partial(_init_state, config), out_shardings=shardings)
 
 
 def _state_shardings(config: PPOConfig, mesh: Mesh) -> Any:
