@@ -565,7 +565,10 @@ def assign_workers(args: argparse.Namespace, jobs: list[Job], workers: int
 
 
 def _longest_first(args: argparse.Namespace, jobs: list[Job]) -> list[Job]:
-    return sorted(jobs, key=lambda job: -(estimate_seconds(args, job) or 10.0))
+    """Table 1's and the random policy's jobs first, then the comparison's; each group
+    longest estimate first."""
+    return sorted(jobs, key=lambda job: (job.kind == "compare",
+                                         -(estimate_seconds(args, job) or 10.0)))
 
 
 def _claim(args: argparse.Namespace, job: Job) -> bool:

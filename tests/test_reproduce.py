@@ -228,6 +228,8 @@ def test_workers_get_the_longest_jobs_first():
     queues = repro.assign_workers(args, jobs, 8)
     assert sorted(map(str, sum(queues, []))) == sorted(map(str, jobs))
     assert str(queues[0][0]) == "table1:brax/halfcheetah"
+    order = [job.kind for job in repro._longest_first(args, jobs)]
+    assert order == sorted(order, key=lambda kind: kind == "compare")  # Table 1's jobs first
     loads = [sum(repro.estimate_seconds(args, job) for job in queue) for queue in queues]
     assert max(loads) < 1.3 * sum(loads) / len(loads) + 1  # roughly balanced
 
