@@ -53,7 +53,12 @@ class _CompileCounter(logging.Handler):
 @pytest.fixture(scope="module")
 def clip_steps():
     """Three chained calls of the compiled clip step, with the compiles of each call."""
-    config = _config()
+    return chained_steps(_config())
+
+
+def chained_steps(config, calls=3):
+    """`(step, state, compiles, metrics)` after `calls` chained calls of the compiled step
+    of `config`: the last state, the compile messages and the metrics of each call."""
     step = ppo_jax.make_update_step(config)
     state = ppo_jax.init(config, jax.random.key(0))
     counter = _CompileCounter()
@@ -62,7 +67,7 @@ def clip_steps():
     compiles, metrics = [], []
     try:
         with jax.log_compiles():
-            for _ in range(3):
+            for _ in range(calls):
                 before = len(counter.messages)
                 state, m = step(state)
                 jax.block_until_ready(m)

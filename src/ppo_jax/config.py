@@ -92,6 +92,20 @@ class PPOConfig:
     max_grad_norm: float = _field(0.5, "global gradient-norm clip; 0 or less turns it off")
     gamma: float = _field(0.99, "discount factor")
     gae_lambda: float = _field(0.95, "GAE lambda")
+    gae_segment_length: int | None = _field(
+        None, "GAE over segments of this many steps: the unroll is cut into pieces of k "
+        "steps, each bootstrapping from the value of the observation after its last step "
+        "(Brax's unroll_length); unroll_length must divide by it. None: GAE over the whole "
+        "unroll")
+    recompute_advantages: bool = _field(
+        False, "recompute the advantages and value targets of every minibatch from the "
+        "current value params (held constant in the gradient), as Brax does; minibatches are "
+        "then made of whole segments (gae_segment_length, else whole unrolls), shuffled as "
+        "units, and num_envs*unroll_length/segment must divide by num_minibatches. The "
+        "value target is the recomputed lambda-return (recomputed advantage + current "
+        "value); normalize_advantages normalises the recomputed advantages over the "
+        "minibatch; clip_value still clips around the values of the params that collected "
+        "the batch")
     # Implementation details.
     normalize_observations: bool = _field(True, "running mean/std observation normalisation")
     obs_clip: float = _field(10.0, "clip normalised observations to [-obs_clip, obs_clip]")
@@ -216,9 +230,11 @@ def validate(config: PPOConfig) -> None:
     if c.devices is not None:
         _check(isinstance(c.devices, int) and c.devices > 0, "devices",
                f"must be a positive integer or None, got {c.devices!r}")
-    _check(c.batch_size % c.num_minibatches == 0, "num_minibatches",
-           f"the batch num_envs*unroll_length = {c.num_envs}*{c.unroll_length} = "
-           f"{c.batch_size} does not divide into {c.num_minibatches} minibatches")
+    segment = c.gae_segment_length
+    if segment is not None:
+        _check(isinstance(segment, int) and not isinstance(segment, bool) and segment > 0,
+               "gae_segment_length", f"must be a positive integer or None, got {segment!r}")
+    check_batch_shape(c, c.unroll_length, c.num_envs)
     for name in ("gamma", "gae_lambda"):
         value = getattr(c, name)
         _check(_is_number(value) and 0.0 <= value <= 1.0, name,
@@ -248,6 +264,24 @@ def validate(config: PPOConfig) -> None:
         sizes = getattr(c, name)
         _check(isinstance(sizes, tuple) and all(isinstance(s, int) and s > 0 for s in sizes),
                name, f"must be a tuple of positive integers, got {sizes!r}")
+
+
+def check_batch_shape(config: PPOConfig, num_steps: int, num_envs: int) -> None:
+    """Raise ValueError naming the field when a `[num_steps, num_envs]` batch does not split
+    into the config's segments and minibatches."""
+    c = config
+    batch_size = num_steps * num_envs
+    _check(batch_size % c.num_minibatches == 0, "num_minibatches",
+           f"the batch num_envs*unroll_length = {num_envs}*{num_steps} = "
+           f"{batch_size} does not divide into {c.num_minibatches} minibatches")
+    segment = num_steps if c.gae_segment_length is None else c.gae_segment_length
+    _check(num_steps % segment == 0, "gae_segment_length",
+           f"unroll_length = {num_steps} does not divide into segments of {segment} steps")
+    segments = batch_size // segment
+    _check(not c.recompute_advantages or segments % c.num_minibatches == 0,
+           "recompute_advantages", f"needs minibatches of whole segments, but the "
+           f"num_envs*unroll_length/segment = {num_envs}*{num_steps}/{segment} = {segments} "
+           f"segments do not divide into {c.num_minibatches} minibatches")
 
 
 def _is_number(value: Any) -> bool:

@@ -46,6 +46,24 @@ def gae(rewards: jax.Array, values: jax.Array, bootstrap_values: jax.Array,
     return advantages, advantages + values
 
 
+def segments(x: jax.Array, length: int) -> jax.Array:
+    """Cut a time-major `[T, B, ...]` array into segments of `length` steps, laid side by side
+    as a time-major batch: `[length, T // length * B, ...]`, whose column `i * B + b` holds
+    steps `i * length ... (i + 1) * length - 1` of column b.
+
+    GAE on the result is GAE within each segment: the recursion stops at every segment end,
+    and the last step of a segment bootstraps from the value of its next observation (which
+    `gae` takes from `bootstrap_values` at every step anyway). With `length = T` the array is
+    unchanged.
+    """
+    num_steps = x.shape[0]
+    if num_steps % length:
+        raise ValueError(f"a time axis of {num_steps} steps does not divide into segments of "
+                         f"{length}")
+    x = jnp.swapaxes(x.reshape((num_steps // length, length) + x.shape[1:]), 0, 1)
+    return x.reshape((length, -1) + x.shape[3:])
+
+
 def rewards_to_go(rewards: jax.Array, dones: jax.Array, *, gamma: float | jax.Array
                   ) -> jax.Array:
     """Discounted Monte-Carlo return of each step within its episode: `[T, ...]`.

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 
 from ppo_jax import distributions
 from ppo_jax.config import OBJECTIVES
+from ppo_jax.gae import gae
 
 
 def policy_loss(log_prob: jax.Array, old_log_prob: jax.Array, advantages: jax.Array, *,
@@ -80,8 +81,23 @@ def value_loss(values: jax.Array, returns: jax.Array, old_values: jax.Array | No
     return 0.5 * jnp.mean(jnp.maximum(unclipped, (clipped_values - returns) ** 2))
 
 
+class Segments(NamedTuple):
+    """What recomputing GAE needs besides the values: `[B, k, ...]`, B whole segments of k
+    steps (segment-major), as `Minibatch.segments` carries them."""
+
+    rewards: jax.Array        # [B, k]
+    next_obs: jax.Array       # [B, k, obs_dim] TRUE next observations, already normalised
+    terminations: jax.Array   # [B, k]
+    truncations: jax.Array    # [B, k]
+
+
 class Minibatch(NamedTuple):
-    """What the loss needs of each sample; every field is `[B, ...]`."""
+    """What the loss needs of each sample; every field is `[B, ...]`.
+
+    With `config.recompute_advantages` every field is `[B, k, ...]` (B whole segments of k
+    steps) and `segments` is set; `advantages` and `returns` are then the ones of the params
+    that collected the batch, replaced in the loss.
+    """
 
     obs: jax.Array            # [B, obs_dim], already normalised
     raw_actions: jax.Array    # [B, action_dim], pre-squash / pre-clip sample
@@ -91,6 +107,19 @@ class Minibatch(NamedTuple):
     values: jax.Array         # [B] V_old(s)
     advantages: jax.Array     # [B]
     returns: jax.Array        # [B] value targets
+    segments: Segments | None = None
+
+
+def recompute_targets(values: jax.Array, bootstrap_values: jax.Array, segments: Segments,
+                      hyper: Any) -> tuple[jax.Array, jax.Array]:
+    """GAE advantages and value targets of segment-major `[B, k]` samples, from the values
+    of their observations and of their next observations; constants of the gradient."""
+    inputs = (segments.rewards, values, bootstrap_values, segments.terminations,
+              segments.truncations)
+    advantages, returns = gae(*(jnp.swapaxes(x, 0, 1) for x in inputs), gamma=hyper.gamma,
+                              lam=hyper.gae_lambda)
+    return jax.lax.stop_gradient((jnp.swapaxes(advantages, 0, 1),
+                                  jnp.swapaxes(returns, 0, 1)))
 
 
 def ppo_loss(params: Any, minibatch: Minibatch, hyper: Any, beta: jax.Array, *,
@@ -114,14 +143,18 @@ def ppo_loss(params: Any, minibatch: Minibatch, hyper: Any, beta: jax.Array, *,
     log_std = jnp.broadcast_to(log_std, mean.shape)
     log_prob = distributions.log_prob(minibatch.raw_actions, mean, log_std, config.squash)
     kl = distributions.kl(minibatch.old_means, minibatch.old_log_stds, mean, log_std)
-    advantages = minibatch.advantages
+    values = networks.value.apply(params.value, minibatch.obs)
+    advantages, returns = minibatch.advantages, minibatch.returns
+    if config.recompute_advantages:
+        bootstrap_values = networks.value.apply(params.value, minibatch.segments.next_obs)
+        advantages, returns = recompute_targets(values, bootstrap_values, minibatch.segments,
+                                                hyper)
     if config.normalize_advantages:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
     pi_loss = policy_loss(log_prob, minibatch.log_probs, advantages,
                           objective=config.objective, clip_eps=hyper.clip_eps, kl=kl, beta=beta)
 
-    values = networks.value.apply(params.value, minibatch.obs)
-    v_loss = value_loss(values, minibatch.returns,
+    v_loss = value_loss(values, returns,
                         minibatch.values if config.clip_value else None,
                         hyper.value_clip_eps if config.clip_value else None)
     entropy_sample = None

@@ -3,7 +3,8 @@
     update_step(state):
       rollout   lax.scan over T of (policy sample -> vmapped env.step)
       rewards   scaled by the running std of the discounted return
-      ppo_update: values -> GAE -> K epochs x M shuffled minibatches -> adapt beta
+      ppo_update: values -> GAE (over the unroll, or segments of it) -> K epochs x M
+                  shuffled minibatches (optionally recomputing GAE in each) -> adapt beta
                   -> observation statistics
 
 Everything is a pure function of an explicit `TrainState`; the config is static.
@@ -22,8 +23,9 @@ from brax.envs.base import Env, State
 from jax.sharding import Mesh
 
 from ppo_jax import distributions, environments, losses, normalization, sharding
-from ppo_jax.config import Hyperparams, PPOConfig
+from ppo_jax.config import Hyperparams, PPOConfig, check_batch_shape
 from ppo_jax.gae import gae as compute_gae
+from ppo_jax.gae import segments
 from ppo_jax.networks import Networks, Params, make_networks
 from ppo_jax.rollout import EpisodeSums, Transition, policy_action, rollout
 
@@ -150,12 +152,58 @@ def _explained_variance(values: jax.Array, returns: jax.Array) -> jax.Array:
     return jnp.where(var_returns > 0, 1.0 - jnp.var(returns - values) / var_returns, jnp.nan)
 
 
+def minibatch_samples(state: TrainState, batch: Transition, config: PPOConfig,
+                      networks: Networks) -> losses.Minibatch:
+    """The samples SGD shuffles, with the values and GAE of the params that collected them.
+
+    GAE runs within segments of `config.gae_segment_length` steps (default the whole
+    unroll). The samples are `[T*B, ...]` single transitions, or with
+    `config.recompute_advantages` `[S, k, ...]`: the S = T*B/k whole segments of k steps,
+    with what the loss needs to recompute their GAE (`Minibatch.segments`).
+
+    Args:
+      state: the train state (params and observation statistics).
+      batch: a `Transition` batch `[T, B, ...]` (see `ppo_update_fn`).
+      config: the static config.
+      networks: the modules.
+    """
+    num_steps, num_envs = batch.rewards.shape
+    check_batch_shape(config, num_steps, num_envs)
+    length = config.gae_segment_length or num_steps
+    batch = jax.tree.map(lambda x: segments(x, length), batch)  # [k, S, ...]
+
+    def normalize(obs):
+        if not config.normalize_observations:
+            return obs
+        return normalization.normalize(state.obs_stats, obs, config.obs_clip)
+
+    obs = normalize(batch.obs)
+    next_obs = normalize(batch.next_obs)
+    values = networks.value.apply(state.params.value, obs)
+    bootstrap_values = networks.value.apply(state.params.value, next_obs)
+    old_means, old_log_stds = networks.policy.apply(state.params.policy, obs)
+    old_log_stds = jnp.broadcast_to(old_log_stds, old_means.shape)
+    advantages, returns = compute_gae(batch.rewards, values, bootstrap_values,
+                                      batch.terminations, batch.truncations,
+                                      gamma=state.hyper.gamma, lam=state.hyper.gae_lambda)
+    gae_inputs = None
+    if config.recompute_advantages:
+        gae_inputs = losses.Segments(batch.rewards, next_obs, batch.terminations,
+                                     batch.truncations)
+    samples = losses.Minibatch(obs, batch.raw_actions, batch.log_probs, old_means,
+                               old_log_stds, values, advantages, returns, gae_inputs)
+    if config.recompute_advantages:
+        return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), samples)
+    return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), samples)
+
+
 def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
                   networks: Networks | None = None, mesh: Mesh | None = None
                   ) -> tuple[TrainState, dict[str, jax.Array]]:
     """The SGD phase of one PPO iteration on a batch collected by anyone (not jitted).
 
-    Values, GAE, K epochs of M shuffled minibatches, the adaptive-KL beta update (after the
+    Values, GAE (`minibatch_samples`), K epochs of M shuffled minibatches (of transitions, or
+    of whole segments whose GAE the loss recomputes), the adaptive-KL beta update (after the
     epochs, from the mean KL of the final policy to the old one over the whole batch), and
     the observation statistics update (after the epochs, so that every minibatch sees the
     same normalisation the batch was collected with and the first ratio is exactly 1).
@@ -175,30 +223,9 @@ def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
     """
     if networks is None:
         networks = make_networks(config, batch.raw_actions.shape[-1])
-    num_steps, num_envs = batch.rewards.shape
-    batch_size = num_steps * num_envs
-    if batch_size % config.num_minibatches:
-        raise ValueError(f"num_minibatches: the batch of {num_steps}*{num_envs} = {batch_size} "
-                         f"transitions does not divide into {config.num_minibatches} minibatches")
     hyper = state.hyper
-
-    def normalize(obs):
-        if not config.normalize_observations:
-            return obs
-        return normalization.normalize(state.obs_stats, obs, config.obs_clip)
-
-    obs = normalize(batch.obs)
-    values = networks.value.apply(state.params.value, obs)
-    bootstrap_values = networks.value.apply(state.params.value, normalize(batch.next_obs))
-    old_means, old_log_stds = networks.policy.apply(state.params.policy, obs)
-    old_log_stds = jnp.broadcast_to(old_log_stds, old_means.shape)
-    advantages, returns = compute_gae(batch.rewards, values, bootstrap_values,
-                                      batch.terminations, batch.truncations,
-                                      gamma=hyper.gamma, lam=hyper.gae_lambda)
-    samples = losses.Minibatch(obs, batch.raw_actions, batch.log_probs, old_means,
-                               old_log_stds, values, advantages, returns)
-    samples = jax.tree.map(lambda x: x.reshape((batch_size,) + x.shape[2:]), samples)
-    samples = sharding.constrain_batch(samples, mesh)
+    samples = sharding.constrain_batch(minibatch_samples(state, batch, config, networks), mesh)
+    num_units = samples.values.shape[0]  # transitions, or whole segments
     learning_rate = _learning_rate(state, config)
     key, epochs_key = jax.random.split(state.key)
     sgd_step = functools.partial(_sgd_step, state=state, learning_rate=learning_rate,
@@ -210,7 +237,7 @@ def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
         return (params, opt_state), metrics
 
     def epoch(carry, epoch_key):
-        order = jax.random.permutation(epoch_key, batch_size)
+        order = jax.random.permutation(epoch_key, num_units)
         minibatches = jax.tree.map(
             lambda x: x[order].reshape((config.num_minibatches, -1) + x.shape[1:]), samples)
         minibatches = sharding.constrain_batch(minibatches, mesh, axis=1)
@@ -239,7 +266,8 @@ def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
 
     metrics.update(kl_final=kl_final, kl_beta=kl_beta, learning_rate=learning_rate,
                    explained_variance=_explained_variance(samples.values, samples.returns),
-                   value_mean=jnp.mean(samples.values), advantage_mean=jnp.mean(advantages))
+                   value_mean=jnp.mean(samples.values),
+                   advantage_mean=jnp.mean(samples.advantages))
     new_state = state.replace(params=params, opt_state=opt_state, kl_beta=kl_beta,
                               obs_stats=obs_stats, key=key, iteration=state.iteration + 1)
     return new_state, metrics
