@@ -12,6 +12,13 @@ lines with the same values (timing fields aside) as the run never interrupted, a
 same machine its final parameters are bitwise the same. Checkpoints never force a log line:
 the lines a run writes depend only on its config.
 
+Metrics stay on the device between boundaries (iterations that log a line, evaluate or
+save). A boundary's host side (one `device_get` of the metrics since the previous one and of
+its evaluation, the finite check, the line, the checkpoint) runs after the next iteration has
+been dispatched, so the device is not left idle while the host fetches and writes; a stop or
+the end is handled at once. The step does not donate its input, so the boundary's state is
+still there to save.
+
 Failures: a non-finite loss, gradient norm or parameter (flags computed in the compiled
 step) stops the run before anything is saved from the bad iteration, so the latest
 checkpoint is the last good one.
@@ -201,6 +208,25 @@ class _Window:
                 "means": dict(self.means), "last": dict(self.last)}
 
 
+@dataclasses.dataclass(frozen=True)
+class _Boundary:
+    """An iteration after which the host logs or saves: its state and what is on the device.
+
+    `metrics` are the per-iteration metrics since the previous boundary, `eval_returns`
+    the evaluation dispatched with it (None when none is due or it waits for the finite
+    check); all still device arrays.
+    The state is kept for the checkpoint (the step does not donate its input buffers).
+    """
+
+    iteration: int
+    state: TrainState
+    metrics: list[dict[str, jax.Array]]
+    log: bool
+    checkpoint: bool
+    evaluate: bool
+    eval_returns: jax.Array | None
+
+
 def _check_finite(fetched: list[dict[str, np.ndarray]], first_iteration: int,
                   batch_size: int, checkpointer: checkpoint_lib.Checkpointer) -> None:
     for offset, row in enumerate(fetched):
@@ -321,9 +347,9 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
     def wall() -> float:
         return wall_offset + time.time() - start_time
 
-    def save() -> None:
-        checkpointer.save(iteration, state, {
-            "iteration": iteration, "metrics_offset": metrics_log.offset(),
+    def save(at_iteration: int, at_state: TrainState) -> None:
+        checkpointer.save(at_iteration, at_state, {
+            "iteration": at_iteration, "metrics_offset": metrics_log.offset(),
             "window": window.to_dict(), "wall_s": wall(), "config": config.to_dict()})
 
     def result(status: str, compile_s: float, last_eval: float | None = None,
@@ -351,7 +377,7 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
 
         if stop:  # asked to stop while compiling
             if iteration not in checkpointer.all_steps():
-                save()
+                save(iteration, state)
             console.message(f"stopped by {stop[0]} at iteration {iteration}; {resume_hint}",
                             important=True)
             return result("interrupted", compile_s)
@@ -360,41 +386,27 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
         last_eval: float | None = None
         pending: list[dict[str, jax.Array]] = []
         window_start_iteration, window_start_time = iteration, time.time()
-        this_call = 0
-        while iteration < config.num_iterations:
-            try:
-                state, metrics = compiled(state)
-            except FloatingPointError as error:  # raised by --debug-nans
-                raise RunError(f"--debug-nans: {_first_line(error)} in iteration "
-                               f"{iteration + 1}; the run stopped; {_kept(checkpointer)}",
-                               exit_code=1) from None
-            pending.append(metrics)
-            iteration += 1
-            this_call += 1
-            at_end = iteration == config.num_iterations
-            stopping = bool(stop) or (max_iterations is not None
-                                      and this_call >= max_iterations)
-            eval_due = evaluator is not None and (iteration % config.eval_every == 0
-                                                  or at_end)
-            log_due = iteration % config.log_every == 0 or eval_due or at_end
-            checkpoint_due = (at_end or stopping or (
-                config.checkpoint_every and iteration % config.checkpoint_every == 0))
-            if not (log_due or checkpoint_due):
-                continue
-            fetched = jax.device_get(pending)
-            pending = []
-            _check_finite(fetched, iteration - len(fetched) + 1, batch_size, checkpointer)
+
+        def evaluate(at_iteration: int, at_state: TrainState) -> jax.Array:
+            key = jax.random.fold_in(eval_stream, at_iteration)
+            return evaluator(at_state.params, at_state.obs_stats, key)["returns"]
+
+        def finish(due: _Boundary) -> None:
+            """The host side of a boundary: fetch, check, log, save, in that order."""
+            nonlocal window, window_start_iteration, window_start_time, last_row, last_eval
+            fetched, returns = jax.device_get((due.metrics, due.eval_returns))
+            _check_finite(fetched, due.iteration - len(fetched) + 1, batch_size, checkpointer)
+            if due.evaluate and returns is None:  # not dispatched ahead: now, on a good state
+                returns = jax.device_get(evaluate(due.iteration, due.state))
             window.add(fetched)
-            if log_due:
+            if due.log:
                 now = time.time()
-                row = {"iteration": iteration, "step": iteration * batch_size, **window.row(),
-                       "sps": ((iteration - window_start_iteration) * batch_size
+                row = {"iteration": due.iteration, "step": due.iteration * batch_size,
+                       **window.row(),
+                       "sps": ((due.iteration - window_start_iteration) * batch_size
                                / max(now - window_start_time, 1e-9)),
                        "wall_s": wall()}
-                if eval_due:
-                    key = jax.random.fold_in(eval_stream, iteration)
-                    returns = jax.device_get(evaluator(state.params, state.obs_stats,
-                                                       key)["returns"])
+                if returns is not None:
                     last_eval = float(np.mean(returns))
                     row["eval_return"] = last_eval
                     row["eval_return_std"] = float(np.std(returns))
@@ -405,9 +417,48 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
                 console.update(row)
                 last_row = row
                 window = _Window()
-                window_start_iteration, window_start_time = iteration, time.time()
-            if checkpoint_due:
-                save()
+                window_start_iteration, window_start_time = due.iteration, time.time()
+            if due.checkpoint:
+                save(due.iteration, due.state)
+
+        # A boundary's host side waits until the next iteration is dispatched, so the
+        # device never idles while the host fetches and writes (one boundary behind).
+        deferred: _Boundary | None = None
+        this_call = 0
+        while iteration < config.num_iterations:
+            try:
+                state, metrics = compiled(state)
+            except FloatingPointError as error:  # raised by --debug-nans
+                if deferred is not None:  # the iteration before was good: log and save it
+                    finish(deferred)
+                raise RunError(f"--debug-nans: {_first_line(error)} in iteration "
+                               f"{iteration + 1}; the run stopped; {_kept(checkpointer)}",
+                               exit_code=1) from None
+            pending.append(metrics)
+            iteration += 1
+            this_call += 1
+            if deferred is not None:
+                finish(deferred)
+                deferred = None
+            at_end = iteration == config.num_iterations
+            stopping = bool(stop) or (max_iterations is not None
+                                      and this_call >= max_iterations)
+            eval_due = evaluator is not None and (iteration % config.eval_every == 0
+                                                  or at_end)
+            log_due = iteration % config.log_every == 0 or eval_due or at_end
+            checkpoint_due = (at_end or stopping or (
+                config.checkpoint_every and iteration % config.checkpoint_every == 0))
+            if not (log_due or checkpoint_due):
+                continue
+            # Under --debug-nans nothing waits, and nothing is evaluated before its check.
+            defer = not (at_end or stopping or debug_nans)
+            due = _Boundary(iteration, state, pending, log_due, bool(checkpoint_due), eval_due,
+                            evaluate(iteration, state) if eval_due and defer else None)
+            pending = []
+            if defer:
+                deferred = due
+                continue
+            finish(due)
             if stopping and not at_end:
                 reason = stop[0] if stop else f"max_iterations={max_iterations}"
                 console.message(f"stopped by {reason} at iteration {iteration} (step "

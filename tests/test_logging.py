@@ -1,0 +1,105 @@
+"""When the runner moves metrics from the device to the host.
+
+Metrics stay on the device between boundaries (log lines, checkpoints), and a boundary's
+fetch waits until the next iteration has been dispatched, so the device never idles while
+the host writes. The tests record the order of the two events, dispatching a step and
+`jax.device_get`, in a real run.
+"""
+
+from __future__ import annotations
+
+import json
+
+import jax
+
+import ppo_jax
+from ppo_jax import runner
+from ppo_jax.checkpoint import Checkpointer
+
+ITERATIONS = 20
+
+
+class _RecordedStep:
+    """Stands in for `make_update_step(config)`: the same step, each call recorded."""
+
+    def __init__(self, step, events: list[str]):
+        self._step, self._events = step, events
+
+    def lower(self, state):
+        compiled = self._step.lower(state).compile()
+        events = self._events
+
+        class _Compiled:
+            def compile(self):
+                def call(state):
+                    events.append("step")
+                    return compiled(state)
+
+                return call
+
+        return _Compiled()
+
+
+def _recorded_run(tmp_path, monkeypatch, max_iterations=None, **fields
+                  ) -> tuple[list[str], runner.RunResult]:
+    events: list[str] = []
+    make_update_step = runner.make_update_step
+    device_get, save = jax.device_get, Checkpointer.save
+    saving: list[bool] = []
+
+    def recorded_get(tree):
+        if not saving:  # what a checkpoint save fetches is the checkpoint's business
+            events.append("get")
+        return device_get(tree)
+
+    def recorded_save(self, *args, **kwargs):
+        saving.append(True)
+        try:
+            return save(self, *args, **kwargs)
+        finally:
+            saving.pop()
+
+    monkeypatch.setattr(runner, "make_update_step",
+                        lambda config: _RecordedStep(make_update_step(config), events))
+    monkeypatch.setattr(jax, "device_get", recorded_get)
+    monkeypatch.setattr(Checkpointer, "save", recorded_save)
+    config = ppo_jax.make_config(env="pendulum", num_envs=2, unroll_length=8,
+                                 num_minibatches=1, num_epochs=1,
+                                 total_steps=16 * ITERATIONS, **fields)
+    result = runner.train_and_log(config, tmp_path / "run", quiet=True, tensorboard=False,
+                                  max_iterations=max_iterations)
+    return events, result
+
+
+def _runs(events: list[str]) -> list[int]:
+    """The lengths of the runs of "step" between fetches: [6, 5, 5, 4] for S*6 G S*5 G..."""
+    return [len(run) for run in "".join("S" if e == "step" else "G" for e in events)
+            .split("G")[:-1]]
+
+
+def test_log_every_5_fetches_once_per_line_after_the_next_step(tmp_path, monkeypatch):
+    events, result = _recorded_run(tmp_path, monkeypatch, log_every=5)
+    assert result.status == "finished" and result.iterations == ITERATIONS
+    assert events.count("step") == ITERATIONS
+    # One fetch per log line (iterations 5, 10, 15, 20), not one per iteration; each but
+    # the last comes after the next iteration was dispatched (after step 6, 11, 16).
+    assert events.count("get") == ITERATIONS // 5, events
+    assert _runs(events) == [6, 5, 5, 4], events
+    with open(tmp_path / "run" / runner.METRICS_FILE, encoding="utf-8") as f:
+        assert [json.loads(line)["iteration"] for line in f] == [5, 10, 15, 20]
+
+
+def test_checkpoints_and_evaluations_fetch_one_step_behind_too(tmp_path, monkeypatch):
+    events, _ = _recorded_run(tmp_path, monkeypatch, log_every=10, checkpoint_every=4,
+                              eval_every=10, eval_episodes=1)
+    # Boundaries at 4, 8, 10 (log + eval), 12, 16: one fetch each, after the next step; at
+    # 20, the end, the metrics and then (once they are known finite) the evaluation.
+    assert _runs(events) == [5, 4, 2, 2, 4, 3, 0], events
+
+
+def test_a_stop_fetches_its_iteration_before_any_further_step(tmp_path, monkeypatch):
+    events, result = _recorded_run(tmp_path, monkeypatch, log_every=3, max_iterations=7)
+    assert result.status == "interrupted" and result.iterations == 7
+    # Lines at 3 and 6 fetched after steps 4 and 7; the stop at 7 (a checkpoint) at once.
+    assert _runs(events) == [4, 3, 0], events
+    assert events[-1] == "get"
