@@ -103,16 +103,20 @@ def init(config: PPOConfig, key: jax.Array, hyper: Hyperparams | None = None) ->
       key: PRNG key.
       hyper: traced coefficients; default `config.hyperparams()`.
     """
-    mesh = sharding.resolve_mesh(config)
-    if mesh is None:
-        return _init_state(config, key, hyper)
-    return _sharded_initializer(config, mesh)(key, hyper)
+    return _initializer(config, sharding.resolve_mesh(config))(key, hyper)
 
 
 @functools.lru_cache(maxsize=32)
-def _sharded_initializer(config: PPOConfig, mesh: Mesh) -> Any:
-    """The jitted `(key, hyper) -> TrainState` laid out for `mesh`; one per (config, mesh),
-    so repeated `init`s with the same config reuse its compile."""
+def _initializer(config: PPOConfig, mesh: Mesh | None) -> Any:
+    """The jitted `(key, hyper) -> TrainState`, laid out for `mesh` when given; one per
+    (config, mesh), so repeated `init`s with the same config reuse its compile.
+
+    One compiled program, not op-by-op dispatch: for a Brax env the eager reset compiles
+    each of its many small ops on its own (brax/ant on mjx, 256 envs, 2-core CPU: 52.7 s
+    eager against 17.6 s jitted for the first init).
+    """
+    if mesh is None:
+        return jax.jit(functools.partial(_init_state, config))
     shardings = _state_shardings(config, mesh)
     return jax.jit(functools.partial(_init_state, config), out_shardings=shardings)
 
