@@ -362,3 +362,37 @@ def test_unknown_env_raises_at_init_and_make_env():
         ppo_jax.make_update_step(config)
     with pytest.raises(ValueError, match="pendulum"):
         environments.make_env("no_such_env")
+
+
+@pytest.mark.parametrize("when", ["after", "before"])
+def test_obs_stats_update_order(when):
+    # A batch collected by the state's own policy, on observations far from the fresh
+    # statistics (mean 0, std 1), so taking them in moves the normalisation a lot.
+    config = _config(obs_stats_update=when)
+    state = ppo_jax.init(config, jax.random.key(3))
+    batch = _random_batch(4)
+    obs = batch.obs * 2.0 + 3.0
+    from ppo_jax.networks import make_networks
+    from ppo_jax.rollout import policy_action
+
+    policy = make_networks(config, 1).policy
+    taken = policy_action(policy, state.params.policy, state.obs_stats, jnp.asarray(obs),
+                          jax.random.key(5), normalize=True, obs_clip=config.obs_clip,
+                          squash=False, action_low=-2.0, action_high=2.0)
+    batch = batch._replace(obs=obs, next_obs=obs, raw_actions=taken.raw_action,
+                           log_probs=taken.log_prob)
+    new_state, metrics = ppo_jax.ppo_update(state, batch, config)
+    # Either way the statistics end up holding the batch.
+    assert float(new_state.obs_stats.count) == T * B
+    np.testing.assert_allclose(np.asarray(new_state.obs_stats.mean), obs.reshape(-1, 3).mean(0),
+                               rtol=1e-4, atol=1e-4)
+    first_ratio = float(metrics["first_ratio"])
+    if when == "after":  # SGD sees the normalisation the batch was collected with
+        assert abs(first_ratio - 1.0) <= 1e-6
+    else:  # Brax's order: the behaviour log-probs no longer match the normalised inputs
+        assert abs(first_ratio - 1.0) > 1e-3
+
+
+def test_obs_stats_update_rejects_unknown_values():
+    with pytest.raises(ValueError, match="^obs_stats_update: got 'during'; choose one of"):
+        _config(obs_stats_update="during")

@@ -22,6 +22,7 @@ BACKENDS = ("generalized", "mjx", "positional", "spring")
 POLICY_STDS = ("fixed", "state")
 KERNEL_INITS = ("orthogonal", "lecun_uniform")
 ENTROPY_ESTIMATES = ("gaussian", "sample")
+OBS_STATS_UPDATES = ("after", "before")
 
 
 def _field(default: Any, help: str, **kwargs: Any) -> Any:
@@ -109,6 +110,11 @@ class PPOConfig:
     # Implementation details.
     normalize_observations: bool = _field(True, "running mean/std observation normalisation")
     obs_clip: float = _field(10.0, "clip normalised observations to [-obs_clip, obs_clip]")
+    obs_stats_update: str = _field(
+        "after", "when the observation statistics take in the new batch: 'after' the epochs "
+        "(every minibatch sees the normalisation the batch was collected with, so the first "
+        "ratio is exactly 1) or 'before' them (Brax's order: SGD sees the updated "
+        "normalisation, so the first ratio differs from 1 while the statistics move)")
     normalize_rewards: bool = _field(True, "scale rewards by the running std of the "
                                      "discounted return")
     reward_clip: float = _field(10.0, "clip scaled rewards to [-reward_clip, reward_clip]")
@@ -209,7 +215,8 @@ def validate(config: PPOConfig) -> None:
            f"unknown objective {c.objective!r}; choose one of: {', '.join(OBJECTIVES)}")
     for name, choices in (("reset", RESETS), ("activation", ACTIVATIONS),
                           ("policy_std", POLICY_STDS), ("kernel_init", KERNEL_INITS),
-                          ("entropy_estimate", ENTROPY_ESTIMATES)):
+                          ("entropy_estimate", ENTROPY_ESTIMATES),
+                          ("obs_stats_update", OBS_STATS_UPDATES)):
         value = getattr(c, name)
         _check(value in choices, name, f"got {value!r}; choose one of: {', '.join(choices)}")
     _check(c.backend is None or c.backend in BACKENDS, "backend",

@@ -209,8 +209,10 @@ def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
     Values, GAE (`minibatch_samples`), K epochs of M shuffled minibatches (of transitions, or
     of whole segments whose GAE the loss recomputes), the adaptive-KL beta update (after the
     epochs, from the mean KL of the final policy to the old one over the whole batch), and
-    the observation statistics update (after the epochs, so that every minibatch sees the
-    same normalisation the batch was collected with and the first ratio is exactly 1).
+    the observation statistics update (by default after the epochs, so that every minibatch
+    sees the same normalisation the batch was collected with and the first ratio is exactly
+    1; `obs_stats_update="before"` normalises the minibatches with the updated statistics,
+    as Brax does).
 
     Args:
       state: the train state; its `env_state` is not touched.
@@ -228,7 +230,12 @@ def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
     if networks is None:
         networks = make_networks(config, batch.raw_actions.shape[-1])
     hyper = state.hyper
-    samples = sharding.constrain_batch(minibatch_samples(state, batch, config, networks), mesh)
+    obs_stats = state.obs_stats
+    if config.normalize_observations:
+        obs_stats = normalization.update(obs_stats, batch.obs)
+    # The statistics the minibatches are normalised with (see `obs_stats_update`).
+    seen = state.replace(obs_stats=obs_stats) if config.obs_stats_update == "before" else state
+    samples = sharding.constrain_batch(minibatch_samples(seen, batch, config, networks), mesh)
     num_units = samples.values.shape[0]  # transitions, or whole segments
     learning_rate = _learning_rate(state, config)
     key, epochs_key = jax.random.split(state.key)
@@ -263,10 +270,6 @@ def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
     elif config.objective == "clip_kl":  # traced switch: adapt where kl_target > 0
         kl_beta = jnp.where(hyper.kl_target > 0,
                             losses.adapt_kl_beta(kl_beta, kl_final, hyper.kl_target), kl_beta)
-
-    obs_stats = state.obs_stats
-    if config.normalize_observations:
-        obs_stats = normalization.update(obs_stats, batch.obs)
 
     metrics.update(kl_final=kl_final, kl_beta=kl_beta, learning_rate=learning_rate,
                    explained_variance=_explained_variance(samples.values, samples.returns),
