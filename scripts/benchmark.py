@@ -139,6 +139,8 @@ def _ppo_settings(row: Row) -> dict[str, Any]:
     settings = dict(PRESETS[row.preset])
     settings.update(env=f"brax/{row.env}", backend=row.backend, num_envs=row.num_envs,
                     unroll_length=row.unroll_length, episode_length=row.episode_length)
+    if settings.get("gae_segment_length"):  # the preset's segments are Brax's unrolls
+        settings["gae_segment_length"] = row.brax_unroll_length
     if row.num_minibatches is not None:
         settings["num_minibatches"] = row.num_minibatches
     if row.num_epochs is not None:

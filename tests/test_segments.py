@@ -160,8 +160,11 @@ def test_command_line_flags_turn_both_on_for_brax_ant():
     config = ppo_jax.make_config(preset, **args)
     assert config.gae_segment_length == 5 and config.recompute_advantages
     assert config.batch_size // 5 // config.num_minibatches == 2048  # Brax's batch_size
-    default = ppo_jax.make_config("brax_ant")
-    assert default.gae_segment_length is None and not default.recompute_advantages
+    default = ppo_jax.make_config("brax_ant")  # Brax's scheme is the preset's own now
+    assert default.gae_segment_length == 5 and default.recompute_advantages
+    off = vars(cli.build_parser().parse_args(["--preset", "brax_ant", "--no-recompute-advantages"]))
+    off.pop("preset")
+    assert not ppo_jax.make_config("brax_ant", **off).recompute_advantages
 
 
 # ---------------------------------------------------------------------------------------

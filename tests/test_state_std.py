@@ -172,6 +172,10 @@ def test_paper_presets_keep_the_fixed_std_and_brax_presets_use_brax_s_policy():
             assert (config.policy_std, config.kernel_init, config.entropy_estimate) == (
                 "state", "lecun_uniform", "sample"), name
             assert math.isclose(math.exp(config.init_log_std), math.log(2.0) + 0.001)
+            # Brax's advantages, normaliser order, observations and resets (issue 3).
+            assert config.recompute_advantages and config.obs_stats_update == "before", name
+            assert config.reset == "cached" and config.obs_clip >= 1e6, name
+            assert config.unroll_length % config.gae_segment_length == 0, name
         else:
             assert "policy_std" not in preset and "kernel_init" not in preset, name
             assert (config.policy_std, config.kernel_init, config.entropy_estimate) == (

@@ -298,7 +298,8 @@ def _is_number(value: Any) -> bool:
 
 # What every Brax preset shares (see the comment above the Brax presets in PRESETS).
 _BRAX_COMMON: dict[str, Any] = dict(
-    reset="rollout", episode_length=1000, num_minibatches=32, gae_lambda=0.95,
+    reset="cached", recompute_advantages=True, obs_stats_update="before", obs_clip=1e6,
+    episode_length=1000, num_minibatches=32, gae_lambda=0.95,
     learning_rate=3e-4, objective="clip", clip_eps=0.3, value_coef=0.5, max_grad_norm=0.0,
     adam_eps=1e-8, anneal_lr=False, normalize_observations=True, normalize_rewards=False,
     normalize_advantages=True, squash=True, policy_std="state", min_std=0.001,
@@ -335,9 +336,15 @@ PRESETS: dict[str, dict[str, Any]] = {
         learning_rate=1e-3, gamma=0.95, gae_lambda=0.95, objective="clip", clip_eps=0.2,
         entropy_coef=0.0, total_steps=300_000, anneal_lr=True, log_every=10,
     ),
-    # Brax tasks. Our one change to Brax's recipe: reset="rollout" (a fresh start per env
-    # slot per rollout) instead of Brax's cached starts. The rest: the PPO settings Brax
-    # publishes in its training notebook
+    # Brax tasks: Brax's PPO as brax.training.agents.ppo (0.14.2) runs it, so that a
+    # brax_* preset learns like Brax's trainer. That includes Brax's cached resets
+    # (reset="cached"), its advantages recomputed per minibatch from the current value net
+    # over unroll-length segments (gae_segment_length = Brax's unroll_length,
+    # recompute_advantages), its normaliser order (obs_stats_update="before") and no
+    # observation clip (obs_clip=1e6). With all four, ours matched Brax's eval return at
+    # equal steps on CPU-scale generalized Ant (2 seeds, benchmarks/RESULTS.md, "Learning
+    # parity"); with none of them it learned about 4x slower. The rest: the PPO settings
+    # Brax publishes in its training notebook
     # (github.com/google/brax, notebooks/training.ipynb, `train_fn` per env) and the
     # defaults of brax.training.agents.ppo (0.14.2): clip 0.3, GAE lambda 0.95, value
     # coefficient 0.5, no gradient clipping (max_grad_norm=None there, 0 here), Adam eps
@@ -354,11 +361,12 @@ PRESETS: dict[str, dict[str, Any]] = {
     # Ours collects one unroll of unroll_length steps per env, so we set unroll_length to
     # Brax's unroll_length * batch_size * num_minibatches / num_envs: the same transitions
     # per update, the same minibatch count and size, the same epochs (GAE runs over the
-    # whole unroll instead of Brax's short pieces).
+    # unroll in segments of Brax's unroll_length, recomputed per minibatch).
     # Ant: 4096 envs, batch 2048, 32 minibatches, unroll 5, 4 epochs: 2048*32/4096 = 16
     # unrolls of 5 -> 80 steps; 327,680 transitions, minibatches of 10,240.
     "brax_ant": dict(
         **_BRAX_COMMON,
+        gae_segment_length=5,
         env="brax/ant", num_envs=4096, unroll_length=80, num_epochs=4, total_steps=50_000_000,
         gamma=0.97, entropy_coef=1e-2, reward_scaling=10.0,
     ),
@@ -366,6 +374,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # entropy 1e-3, reward scaling 1: 512*32/2048 = 8 unrolls of 20 -> 160 steps.
     "brax_halfcheetah": dict(
         **_BRAX_COMMON,
+        gae_segment_length=20,
         env="brax/halfcheetah", num_envs=2048, unroll_length=160, num_epochs=8,
         total_steps=50_000_000, gamma=0.95, entropy_coef=1e-3, reward_scaling=1.0,
     ),
@@ -373,6 +382,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # entropy 1e-3, reward scaling 0.1: 1024*32/2048 = 16 unrolls of 10 -> 160 steps.
     "brax_humanoid": dict(
         **_BRAX_COMMON,
+        gae_segment_length=10,
         env="brax/humanoid", num_envs=2048, unroll_length=160, num_epochs=8,
         total_steps=50_000_000, gamma=0.97, entropy_coef=1e-3, reward_scaling=0.1,
     ),
@@ -382,12 +392,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     # 2M steps: 1024*32/2048 = 16 unrolls of 5 -> 80 steps.
     "brax_inverted_pendulum": dict(
         **_BRAX_COMMON,
+        gae_segment_length=5,
         env="brax/inverted_pendulum", num_envs=2048, unroll_length=80, num_epochs=4,
         total_steps=2_000_000, gamma=0.97, entropy_coef=1e-2, reward_scaling=10.0,
     ),
     # InvertedDoublePendulum: as InvertedPendulum, 20M steps.
     "brax_inverted_double_pendulum": dict(
         **_BRAX_COMMON,
+        gae_segment_length=5,
         env="brax/inverted_double_pendulum", num_envs=2048, unroll_length=80, num_epochs=4,
         total_steps=20_000_000, gamma=0.97, entropy_coef=1e-2, reward_scaling=10.0,
     ),
@@ -397,6 +409,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # repeat, so here every policy step is one env step.
     "brax_reacher": dict(
         **_BRAX_COMMON,
+        gae_segment_length=50,
         env="brax/reacher", num_envs=2048, unroll_length=200, num_epochs=8,
         total_steps=50_000_000, gamma=0.95, entropy_coef=1e-3, reward_scaling=5.0,
     ),
