@@ -24,6 +24,7 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])  # scripts/, for benchmark.py's h
 
 import benchmark  # noqa: E402
 
+import ppo_jax  # noqa: E402
 from ppo_jax.logging import write_json  # noqa: E402
 
 
@@ -39,7 +40,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=50_000_000)
     parser.add_argument("--num-evals", type=int, default=20)
     parser.add_argument("--threshold", type=float, default=6000.0)
-    parser.add_argument("--num-envs", type=int, default=4096)
+    parser.add_argument("--num-envs", type=int, default=None,
+                        help="default: the preset's")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="benchmarks/brax_learning.json")
     args = parser.parse_args(argv)
@@ -49,9 +51,12 @@ def main(argv: list[str] | None = None) -> int:
     benchmark._install_brax_shim()
     from brax.training.agents.ppo import train as brax_ppo
 
-    row = benchmark.Row(args.env, args.backend, args.preset, num_envs=args.num_envs,
-                        unroll_length=80,
-                        brax_unroll_length=5)
+    # The preset's shape: its unroll holds Brax's unrolls of gae_segment_length steps.
+    preset = ppo_jax.make_config(args.preset)
+    row = benchmark.Row(args.env, args.backend, args.preset,
+                        num_envs=args.num_envs or preset.num_envs,
+                        unroll_length=preset.unroll_length,
+                        brax_unroll_length=preset.gae_segment_length)
     kwargs = benchmark.brax_kwargs(row)
     evals: list[dict[str, float]] = []
 
