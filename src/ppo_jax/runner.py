@@ -34,6 +34,7 @@ import os
 import shlex
 import signal
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -314,8 +315,16 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
          debug_nans: bool, max_iterations: int | None, wandb_project: str | None
          ) -> RunResult:
     """The body of `train_and_log`, once the folder and the checkpointer are in place."""
+    update_step = make_update_step(config)
+    if debug_nans:
+        update_step = jax.jit(_without_nan_metrics(update_step))
+    # A fresh run compiles its update step from the state's shapes in a thread while the
+    # main thread builds the state (both compile; on a many-core host they overlap).
+    init_key = jax.random.PRNGKey(config.seed)
+    early_compile = None if resume else _Background(
+        update_step.lower, jax.eval_shape(functools.partial(init, config), init_key))
     # The fresh state is also the target of a restore: it gives the layout over devices.
-    state, metadata = init(config, jax.random.PRNGKey(config.seed)), {}
+    state, metadata = init(config, init_key), {}
     restored = _restore(checkpointer, state, out_dir) if resume else None
     if restored is not None:
         state, metadata = restored
@@ -364,16 +373,15 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
                             f"({iteration} iterations, {iteration * batch_size:,} steps)",
                             important=True)
             return result("finished", 0.0)
-        update_step = make_update_step(config)
-        if debug_nans:
-            update_step = jax.jit(_without_nan_metrics(update_step))
-        compile_start = time.time()
-        compiled = update_step.lower(state).compile()
+        eval_stream = jax.random.fold_in(jax.random.PRNGKey(config.seed), _EVAL_STREAM)
+        evaluator = make_evaluator(config) if config.eval_every else None
+        # The evaluator is first needed `eval_every` iterations in: it compiles in a thread
+        # meanwhile (lower+compile fills the cache that `evaluator(...)` then hits).
+        eval_compile = None if evaluator is None else _Background(
+            evaluator.lower, state.params, state.obs_stats, eval_stream)
+        compiled, compile_s = (early_compile or _Background(update_step.lower, state)).result()
         if debug_nans:  # through `jit`, which JAX checks (it does not check `compiled`)
             compiled = _checked_step(update_step, config)
-        evaluator = make_evaluator(config) if config.eval_every else None
-        compile_s = time.time() - compile_start
-        eval_stream = jax.random.fold_in(jax.random.PRNGKey(config.seed), _EVAL_STREAM)
 
         if stop:  # asked to stop while compiling
             if iteration not in checkpointer.all_steps():
@@ -388,6 +396,8 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
         window_start_iteration, window_start_time = iteration, time.time()
 
         def evaluate(at_iteration: int, at_state: TrainState) -> jax.Array:
+            if eval_compile is not None:
+                eval_compile.result()
             key = jax.random.fold_in(eval_stream, at_iteration)
             return evaluator(at_state.params, at_state.obs_stats, key)["returns"]
 
@@ -562,6 +572,35 @@ def _without_nan_metrics(update_step: Any) -> Any:
         return state, {k: v for k, v in metrics.items() if k not in _NAN_WHEN_EMPTY}
 
     return step
+
+
+class _Background:
+    """`lower(*args).compile()` in a thread, started now; `result()` waits for it.
+
+    `result()` gives `(compiled, seconds the compile took)` and re-raises the thread's
+    error. The thread is not a daemon: a process that never asks still waits for it at
+    exit rather than tearing down a compile in progress.
+    """
+
+    def __init__(self, lower: Any, *args: Any):
+        self._outcome: tuple[Any, float] | BaseException | None = None
+
+        def work() -> None:
+            start = time.time()
+            try:
+                self._outcome = (lower(*args).compile(), time.time() - start)
+            except BaseException as error:  # handed to the caller of result()
+                self._outcome = error
+
+        self._thread = threading.Thread(target=work, name="ppo-jax-compile")
+        self._thread.start()
+
+    def result(self) -> tuple[Any, float]:
+        self._thread.join()
+        if isinstance(self._outcome, BaseException):
+            raise self._outcome
+        assert self._outcome is not None
+        return self._outcome
 
 
 def _first_line(error: BaseException) -> str:
