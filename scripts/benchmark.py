@@ -263,16 +263,20 @@ def _train_ours(row: Row, config, *, target_s: float, min_iterations: int,
 
     import ppo_jax
 
+    from ppo_jax.runner import BackgroundCompile
+
+    # As the runner does: the step compiles from the state's shapes in a thread while the
+    # main thread builds the state.
+    step = ppo_jax.make_update_step(config, donate=True)
+    key = jax.random.PRNGKey(0)
     t = time.perf_counter()
-    state = jax.jit(functools.partial(ppo_jax.init, config))(jax.random.PRNGKey(0))
+    background = BackgroundCompile(step.lower,
+                                   jax.eval_shape(functools.partial(ppo_jax.init, config), key))
+    state = ppo_jax.init(config, key)
     jax.block_until_ready(state)
     init_s = time.perf_counter() - t
-    step = ppo_jax.make_update_step(config, donate=True)
-    t = time.perf_counter()
-    lowered = step.lower(state)
-    trace_s = time.perf_counter() - t
-    compiled = lowered.compile()
-    compile_s = time.perf_counter() - t
+    compiled, compile_s = background.result()
+    trace_s = None  # inside the thread's compile_s
     t = time.perf_counter()
     state, metrics = compiled(state)
     jax.block_until_ready((state, metrics))

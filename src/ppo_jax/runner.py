@@ -321,7 +321,7 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
     # A fresh run compiles its update step from the state's shapes in a thread while the
     # main thread builds the state (both compile; on a many-core host they overlap).
     init_key = jax.random.PRNGKey(config.seed)
-    early_compile = None if resume else _Background(
+    early_compile = None if resume else BackgroundCompile(
         update_step.lower, jax.eval_shape(functools.partial(init, config), init_key))
     # The fresh state is also the target of a restore: it gives the layout over devices.
     state, metadata = init(config, init_key), {}
@@ -377,9 +377,9 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
         evaluator = make_evaluator(config) if config.eval_every else None
         # The evaluator is first needed `eval_every` iterations in: it compiles in a thread
         # meanwhile (lower+compile fills the cache that `evaluator(...)` then hits).
-        eval_compile = None if evaluator is None else _Background(
+        eval_compile = None if evaluator is None else BackgroundCompile(
             evaluator.lower, state.params, state.obs_stats, eval_stream)
-        compiled, compile_s = (early_compile or _Background(update_step.lower, state)).result()
+        compiled, compile_s = (early_compile or BackgroundCompile(update_step.lower, state)).result()
         if debug_nans:  # through `jit`, which JAX checks (it does not check `compiled`)
             compiled = _checked_step(update_step, config)
 
@@ -574,7 +574,7 @@ def _without_nan_metrics(update_step: Any) -> Any:
     return step
 
 
-class _Background:
+class BackgroundCompile:
     """`lower(*args).compile()` in a thread, started now; `result()` waits for it.
 
     `result()` gives `(compiled, seconds the compile took)` and re-raises the thread's
