@@ -366,7 +366,7 @@ def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) ->
             rng = np.random.default_rng(0)
             shape = (config.unroll_length, config.num_envs)
             obs_dim = state.env_state.obs.shape[-1]
-            action_dim = state.params.policy["params"]["log_std"].shape[-1]
+            action_dim = _raw_env(row).action_size  # (a state-dependent std has no log_std)
 
             def normal(*dims):
                 return rng.standard_normal(shape + dims).astype(np.float32)
@@ -590,7 +590,12 @@ def run_parent(args: argparse.Namespace) -> int:
     deadline = _now() + args.budget_s
     versions = _versions()
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    from ppo_jax.config import RESETS
+
     results: list[dict[str, Any]] = []
+    stem = "results_tiny" if args.tiny else "results"
+    earlier = (json.loads((out_dirs[0] / f"{stem}.json").read_text())
+               if args.merge and (out_dirs[0] / f"{stem}.json").exists() else [])
     log = open(out_dirs[-1] / "benchmark.log", "a")
     print(f"benchmark: {len(rows)} rows, budget {args.budget_s:.0f} s, {versions}", flush=True)
     for row in rows:
@@ -626,9 +631,11 @@ def run_parent(args: argparse.Namespace) -> int:
         data["errors"] = errors
         data["ours_over_raw"] = _ratio(data.get("ours_sps"), data.get("raw_sps"))
         data["ours_over_brax"] = _ratio(data.get("ours_sps"), data.get("brax_sps"))
-        data["ours_cached_over_raw"] = _ratio(data.get("ours_cached_sps"), data.get("raw_sps"))
-        data["ours_cached_over_brax"] = _ratio(data.get("ours_cached_sps"),
-                                               data.get("brax_sps"))
+        for mode in RESETS:
+            data[f"ours_{mode}_over_raw"] = _ratio(data.get(f"ours_{mode}_sps"),
+                                                   data.get("raw_sps"))
+            data[f"ours_{mode}_over_brax"] = _ratio(data.get(f"ours_{mode}_sps"),
+                                                    data.get("brax_sps"))
         data["brax_over_raw"] = _ratio(data.get("brax_sps"), data.get("raw_sps"))
         data["ours_first_over_brax_first"] = _ratio(data.get("ours_first_iter_s"),
                                                     data.get("brax_first_iter_s"))
@@ -643,10 +650,10 @@ def run_parent(args: argparse.Namespace) -> int:
             }
         results.append(data)
         for d in out_dirs:
-            write_results(results, d, tiny=args.tiny)
+            write_results(merge_rows(results, earlier), d, tiny=args.tiny)
     log.close()
     for d in out_dirs:
-        write_results(results, d, tiny=args.tiny)
+        write_results(merge_rows(results, earlier), d, tiny=args.tiny)
     print(summary_table(results), flush=True)
     return 0
 
@@ -658,7 +665,9 @@ def _fmt(value: Any, spec: str = ",.0f") -> str:
 COLUMNS = [
     ("env", "env", None), ("backend", "backend", None), ("num_envs", "envs", "d"),
     ("raw_sps", "raw SPS", ",.0f"), ("ours_sps", "ours SPS", ",.0f"),
-    ("ours_over_raw", "ours/raw", ".2f"), ("ours_cached_sps", "ours cached SPS", ",.0f"),
+    ("ours_over_raw", "ours/raw", ".2f"), ("reset", "ours reset", None),
+    ("ours_rollout_sps", "ours rollout SPS", ",.0f"),
+    ("ours_cached_sps", "ours cached SPS", ",.0f"),
     ("ours_random_sps", "ours random SPS", ",.0f"),
     ("brax_sps", "Brax SPS", ",.0f"), ("ours_over_brax", "ours/Brax", ".2f"),
     ("ours_compile_s", "ours compile s", ".1f"), ("brax_compile_s", "Brax compile s", ".1f"),
@@ -666,6 +675,7 @@ COLUMNS = [
     ("brax_first_iter_s", "Brax start->1st iter s", ".1f"),
     ("eval_steps", "eval at steps", ",.0f"), ("ours_eval_return", "ours return", ".1f"),
     ("brax_eval_return", "Brax return", ".1f"), ("device", "card", None),
+    ("date", "date", None),
 ]
 
 
@@ -680,6 +690,8 @@ def summary_table(results: list[dict[str, Any]]) -> str:
 
 
 def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -> None:
+    from ppo_jax.config import RESETS
+
     stem = "results_tiny" if tiny else "results"
     (out_dir / f"{stem}.json").write_text(json.dumps(results, indent=1) + "\n")
     devices = sorted({str(r.get("device")) for r in results if r.get("device")})
@@ -689,15 +701,17 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
                                                            if tiny else ""),
         "",
         f"Produced by `python scripts/benchmark.py {'--tiny' if tiny else '--gpu'}` on "
-        f"{', '.join(devices) or '?'}, {results[0]['date'] if results else ''}; "
-        + ", ".join(f"{k} {v}" for k, v in versions.items()) + ".",
+        f"{', '.join(devices) or '?'} (each row's card and date in its last columns); "
+        "first row's versions: " + ", ".join(f"{k} {v}" for k, v in versions.items()) + ".",
         "",
         "SPS: env steps per second, compile excluded, over whole training iterations (ours and",
         "Brax: 327,680 transitions per iteration on the GPU rows, the same minibatches and",
         "epochs). raw: `lax.scan` of the vmapped raw Brax `env.step`, random actions. ours: the",
-        "presets' `reset=\"rollout\"` (fresh starts drawn once per rollout); 'ours cached' the",
-        "same with `reset=\"cached\"` (Brax's behaviour), 'ours random' with `reset=\"random\"`",
-        "(an env.reset every step). start->1st iter: from the worker process's launch",
+        "preset as it is, its reset mode in 'ours reset'; 'ours <mode> SPS': the same preset",
+        "with the other reset modes (`rollout`: fresh starts drawn once per rollout; `cached`:",
+        "every slot restarts from its first state, Brax's behaviour; `random`: a fresh start",
+        "every episode, an env.reset computed every step). start->1st iter: from the worker",
+        "process's launch",
         "(imports and compile included) to the end of the first training iteration. Returns:",
         "mean first-episode",
         "return of 128 envs (stochastic policy, as Brax's default eval) after the same steps.",
@@ -715,10 +729,13 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
             notes.append(f"ours/raw {r['ours_over_raw']:.2f} against the target 0.8 "
                          + ("(met)" if r["ours_over_raw"] >= 0.8 else
                             f"(missed by {0.8 - r['ours_over_raw']:.2f})"))
-        if r.get("ours_cached_over_raw") is not None:
-            notes.append(f"reset=\"cached\": ours/raw {r['ours_cached_over_raw']:.2f}"
-                         + (f", ours/Brax {r['ours_cached_over_brax']:.2f}"
-                            if r.get("ours_cached_over_brax") is not None else ""))
+        for mode in RESETS:
+            if r.get(f"ours_{mode}_over_raw") is not None:
+                notes.append(f"reset=\"{mode}\": ours/raw {r[f'ours_{mode}_over_raw']:.2f}"
+                             + (f", ours/Brax {r[f'ours_{mode}_over_brax']:.2f}"
+                                if r.get(f"ours_{mode}_over_brax") is not None else ""))
+        if r.get("note"):
+            notes.append(r["note"])
         if r.get("ours_over_brax") is not None and not tiny:
             notes.append(f"ours/Brax {r['ours_over_brax']:.2f} against the target 1.5")
         if r.get("ours_first_over_brax_first") is not None and not tiny:
@@ -728,8 +745,18 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
             notes.append("errors: " + "; ".join(r["errors"]))
         if notes:
             lines.append(f"- {r['env']}/{r['backend']}/{r['num_envs']}: " + "; ".join(notes))
-    (out_dir / ("RESULTS_tiny.md" if tiny else "RESULTS.md")).write_text("\n".join(lines)
-                                                                       + "\n")
+    # Sections written by hand below the table (from the first "## " heading on) are kept.
+    path = out_dir / ("RESULTS_tiny.md" if tiny else "RESULTS.md")
+    old = path.read_text() if path.exists() else ""
+    kept = old[old.index("\n## ") + 1:] if "\n## " in old else ""
+    path.write_text("\n".join(lines) + "\n" + ("\n" + kept if kept else ""))
+
+
+def merge_rows(new: list[dict[str, Any]], old: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """`new` with the rows of `old` that it does not re-measure (same env, backend and
+    num_envs) appended, in `old`'s order; each keeps its own date and card."""
+    measured = {(r["env"], r["backend"], r["num_envs"]) for r in new}
+    return new + [r for r in old if (r["env"], r["backend"], r["num_envs"]) not in measured]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -743,6 +770,9 @@ def main(argv: list[str] | None = None) -> int:
                         "comma-separated, e.g. ant/mjx,ant/generalized")
     parser.add_argument("--quick", action="store_true", help="no evals, short timings")
     parser.add_argument("--no-brax", action="store_true", help="skip Brax's trainer")
+    parser.add_argument("--merge", action="store_true",
+                        help="keep the rows of OUT's results.json that this run does not "
+                             "re-measure (same env, backend, num_envs)")
     parser.add_argument("--budget-s", type=float, default=None,
                         help="deadline for the whole run (default 540 s; --tiny 1500 s)")
     parser.add_argument("--out", default=str(ROOT / "benchmarks"))

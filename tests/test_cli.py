@@ -281,3 +281,13 @@ def test_wandb_hook_is_optional_and_gets_every_row(capsys, tmp_path, monkeypatch
     assert [step for step, _ in logged] == [row["step"] for row in rows]
     for (_, values), row in zip(logged, rows, strict=True):
         assert values["total_loss"] == row["total_loss"]
+
+
+def test_the_run_clock_starts_with_the_process_not_at_import():
+    # wall_s (and so time-to-return figures) must include the interpreter's start and the
+    # imports: a process that sleeps 1 s before importing the CLI sees its clock >= 1 s.
+    code = ("import time; time.sleep(1.0); from ppo_jax import cli; "
+            "print(time.time() - cli._START)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert 1.0 <= float(out.strip()) < 60.0, out

@@ -10,6 +10,7 @@ from __future__ import annotations
 import glob
 import importlib.util
 import json
+import sys
 import math
 import os
 import re
@@ -33,6 +34,7 @@ def _script(name: str):
     spec = importlib.util.spec_from_file_location(f"script_{name}",
                                                   os.path.join(ROOT, "scripts", f"{name}.py"))
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
 
@@ -215,3 +217,22 @@ def test_wandb_hook_is_optional(tmp_path):
     collector = Collect()
     assert log_lib.replay_metrics(path, collector) == 2
     assert [row["step"] for row in collector.rows] == [1, 2]
+
+
+def test_benchmark_merge_keeps_unmeasured_rows_and_the_hand_written_sections(tmp_path):
+    benchmark = _script("benchmark")
+
+    def row(env, backend, sps, date):
+        return {"env": env, "backend": backend, "num_envs": 8, "ours_sps": sps,
+                "date": date, "versions": {"jax": "x"}, "device": "cpu"}
+
+    old = [row("ant", "mjx", 1.0, "old"), row("ant", "generalized", 2.0, "old")]
+    merged = benchmark.merge_rows([row("ant", "mjx", 3.0, "new")], old)
+    assert [(r["backend"], r["ours_sps"], r["date"]) for r in merged] == [
+        ("mjx", 3.0, "new"), ("generalized", 2.0, "old")]
+    (tmp_path / "RESULTS.md").write_text("# old table\n\n## Notes by hand\nkept\n")
+    benchmark.write_results(merged, tmp_path, tiny=False)
+    text = (tmp_path / "RESULTS.md").read_text()
+    assert "old table" not in text and text.endswith("## Notes by hand\nkept\n"), text
+    assert "| ant | mjx | 8 |" in text and "| ant | generalized | 8 |" in text
+    assert json.loads((tmp_path / "results.json").read_text()) == merged

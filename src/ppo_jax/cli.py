@@ -23,7 +23,23 @@ from typing import Any
 from ppo_jax import runner, sharding
 from ppo_jax.config import PRESETS, PPOConfig, make_config
 
-_START = time.time()
+
+
+def _process_start() -> float:
+    """When this process started (`time.time()` scale), so that a run's `wall_s` counts the
+    interpreter's start and the imports too; Linux's /proc, else the time of this import."""
+    try:
+        with open("/proc/self/stat", encoding="ascii") as f:
+            start_ticks = int(f.read().rsplit(")", 1)[1].split()[19])  # field 22, starttime
+        with open("/proc/uptime", encoding="ascii") as f:
+            uptime = float(f.read().split()[0])
+        start = time.time() - uptime + start_ticks / os.sysconf("SC_CLK_TCK")
+        return start if start <= time.time() else time.time()
+    except (OSError, ValueError, IndexError):
+        return time.time()
+
+
+_START = _process_start()
 
 
 class _Parser(argparse.ArgumentParser):
