@@ -185,7 +185,13 @@ def _time_calls(fn, state, *, target_s: float, min_calls: int, max_calls: int):
 
 
 def _first_episode_return(env, act, params, key, num_envs: int, episode_length: int):
-    """Mean return of every env's first episode (capped at episode_length), raw env."""
+    """Mean return of every env's first episode (capped at episode_length), raw env.
+
+    The raw env does not reset, so an env keeps stepping after its episode ended; what it
+    computes then is masked out with `where` (a physics blow-up after the end, NaN, must not
+    reach the sum: 0 * NaN is NaN). A step whose reward or observation is not finite ends
+    a live episode, as a NaN terminates an episode in training, without adding its reward.
+    """
     import jax
     import jax.numpy as jnp
 
@@ -195,12 +201,13 @@ def _first_episode_return(env, act, params, key, num_envs: int, episode_length: 
     def one_step(carry, step_key):
         state, total, alive = carry
         state = jax.vmap(env.step)(state, act(params, state.obs, step_key))
-        total = total + alive * state.reward
-        alive = alive * (1.0 - state.done)
+        finite = jnp.isfinite(state.reward) & jnp.all(jnp.isfinite(state.obs), axis=-1)
+        total = total + jnp.where(alive & finite, state.reward, 0.0)
+        alive = alive & finite & (state.done == 0)
         return (state, total, alive), None
 
-    ones = jnp.ones((num_envs,), jnp.float32)
-    (_, total, _), _ = jax.lax.scan(one_step, (state, 0.0 * ones, ones),
+    carry = (state, jnp.zeros((num_envs,), jnp.float32), jnp.ones((num_envs,), bool))
+    (_, total, _), _ = jax.lax.scan(one_step, carry,
                                     jax.random.split(act_key, episode_length))
     return jnp.mean(total)
 

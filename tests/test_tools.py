@@ -236,3 +236,38 @@ def test_benchmark_merge_keeps_unmeasured_rows_and_the_hand_written_sections(tmp
     assert "old table" not in text and text.endswith("## Notes by hand\nkept\n"), text
     assert "| ant | mjx | 8 |" in text and "| ant | generalized | 8 |" in text
     assert json.loads((tmp_path / "results.json").read_text()) == merged
+
+
+def test_benchmark_evaluator_ignores_what_an_env_computes_after_its_episode_ended():
+    # Brax's raw envs do not reset: a fallen Ant keeps being simulated and may blow up to
+    # NaN after its episode ended. The first-episode return must not see that.
+    import jax
+    import jax.numpy as jnp
+    from brax.envs.base import State
+
+    benchmark = _script("benchmark")
+
+    class Toy:  # reward 1 a step, done at step 3 (slot 0) or 5 (slot 1), NaN after 4
+        def reset(self, key):
+            return State(pipeline_state=None, obs=jnp.zeros(2), reward=jnp.zeros(()),
+                         done=jnp.zeros(()), metrics={},
+                         info={"t": jnp.zeros(()), "end": 3.0 + 2.0 * (key[-1] % 2)})
+
+        def step(self, state, action):
+            t = state.info["t"] + 1
+            reward = jnp.where(t > 4, jnp.nan, 1.0)
+            obs = jnp.where(t > 4, jnp.nan, state.obs + action)
+            return state.replace(obs=obs, reward=reward, done=(t >= state.info["end"]) * 1.0,
+                                 info={**state.info, "t": t})
+
+    def act(params, obs, key):
+        return jnp.zeros_like(obs)
+
+    key = jax.random.PRNGKey(0)
+    ends = np.asarray([3.0 + 2.0 * (int(k[-1]) % 2)
+                       for k in jax.random.split(jax.random.split(key)[0], 8)])
+    mean = float(benchmark._first_episode_return(Toy(), act, None, key, num_envs=8,
+                                                 episode_length=10))
+    # Slots ending at 3 score 3; slots meant to end at 5 hit NaN at 5 and keep 4.
+    assert np.isfinite(mean) and mean == pytest.approx(np.mean(np.minimum(ends, 4.0)))
+    assert set(ends) == {3.0, 5.0}, ends  # both kinds of slot are in the batch
