@@ -1056,7 +1056,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "shared list, then write the tables here")
     parser.add_argument("--gpus", type=int, help="GPUs the workers share: child i runs on GPU "
                         "i mod this (CUDA_VISIBLE_DEVICES); default one GPU per worker. "
-                        "Several workers on one GPU overlap compiles and latency-bound steps")
+                        "Several workers on one GPU overlap their compiles, but their "
+                        "kernels take turns on the GPU (separate processes, no MPS); in the "
+                        "one try, 4 workers on one H200 finished no job in 6 minutes, so "
+                        "on one GPU use 1 worker until shown otherwise")
     parser.add_argument("--claim-dir", help=argparse.SUPPRESS)  # a worker's job claims
     parser.add_argument("--report-only", action="store_true", help="run nothing: write the "
                         "tables from the finished jobs in OUT/raw (and --resume dirs)")
