@@ -269,7 +269,6 @@ def _train_ours(row: Row, config, *, target_s: float, min_iterations: int,
     import jax
 
     import ppo_jax
-
     from ppo_jax.runner import BackgroundCompile
 
     # As the runner does: the step compiles from the state's shapes in a thread while the

@@ -10,11 +10,11 @@ from __future__ import annotations
 import glob
 import importlib.util
 import json
-import sys
 import math
 import os
 import re
 import struct
+import sys
 
 import jax.numpy as jnp
 import numpy as np

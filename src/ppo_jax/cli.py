@@ -24,7 +24,6 @@ from ppo_jax import runner, sharding
 from ppo_jax.config import PRESETS, PPOConfig, make_config
 
 
-
 def _process_start() -> float:
     """When this process started (`time.time()` scale), so that a run's `wall_s` counts the
     interpreter's start and the imports too; Linux's /proc, else the time of this import."""

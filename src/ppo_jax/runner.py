@@ -379,7 +379,8 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
         # meanwhile (lower+compile fills the cache that `evaluator(...)` then hits).
         eval_compile = None if evaluator is None else BackgroundCompile(
             evaluator.lower, state.params, state.obs_stats, eval_stream)
-        compiled, compile_s = (early_compile or BackgroundCompile(update_step.lower, state)).result()
+        compiling = early_compile or BackgroundCompile(update_step.lower, state)
+        compiled, compile_s = compiling.result()
         if debug_nans:  # through `jit`, which JAX checks (it does not check `compiled`)
             compiled = _checked_step(update_step, config)
 
