@@ -343,7 +343,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # recompute_advantages), its normaliser order (obs_stats_update="before") and no
     # observation clip (obs_clip=1e6). With all four, ours matched Brax's eval return at
     # equal steps on CPU-scale generalized Ant (2 seeds, benchmarks/RESULTS.md, "Learning
-    # parity"); with none of them it learned about 4x slower. On an H100, brax_ant on
+    # parity"); with none of them it learned about 4x slower. Left out one at a time (3 seeds),
+    # only the per-minibatch advantages cost beyond the seed spread. On an H100, brax_ant on
     # generalized passed an eval return of 6,000 at 26.2M steps (Brax's trainer: 20.6M); on
     # mjx both stay near 3,500 at 50M (RESULTS.md, "Learning check"). The rest: the PPO settings
     # Brax publishes in its training notebook
