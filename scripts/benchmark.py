@@ -269,20 +269,15 @@ def _train_ours(row: Row, config, *, target_s: float, min_iterations: int,
     import jax
 
     import ppo_jax
-    from ppo_jax.runner import BackgroundCompile
+    from ppo_jax.runner import init_while_compiling
 
-    # As the runner does: the step compiles from the state's shapes in a thread while the
-    # main thread builds the state.
+    # As the runner does: the step compiles in a thread while the main thread builds the state.
     step = ppo_jax.make_update_step(config, donate=True)
-    key = jax.random.PRNGKey(0)
     t = time.perf_counter()
-    background = BackgroundCompile(step.lower,
-                                   jax.eval_shape(functools.partial(ppo_jax.init, config), key))
-    state = ppo_jax.init(config, key)
+    state, compiling = init_while_compiling(config, jax.random.PRNGKey(0), step)
     jax.block_until_ready(state)
     init_s = time.perf_counter() - t
-    compiled, compile_s = background.result()
-    trace_s = None  # inside the thread's compile_s
+    compiled, compile_s = compiling.result()
     t = time.perf_counter()
     state, metrics = compiled(state)
     jax.block_until_ready((state, metrics))
@@ -299,7 +294,7 @@ def _train_ours(row: Row, config, *, target_s: float, min_iterations: int,
     record = dict(
         sps=config.batch_size / iteration_s, iteration_s=iteration_s,
         iteration_s_spread=[min(times), max(times)], compile_s=compile_s,
-        trace_s=trace_s, init_s=init_s, first_call_s=first_call_s,
+        init_s=init_s, first_call_s=first_call_s,
         iterations=1 + len(times), first_done=first_done,
         episode_return=float(metrics["episode_return"]),
     )
@@ -324,7 +319,7 @@ def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) ->
                            max_iterations=row.max_iterations)
     rec.set(ours_sps=r["sps"], ours_iteration_s=r["iteration_s"],
             ours_iteration_s_spread=r["iteration_s_spread"], ours_compile_s=r["compile_s"],
-            ours_trace_s=r["trace_s"], ours_init_s=r["init_s"],
+            ours_init_s=r["init_s"],
             ours_first_call_s=r["first_call_s"], ours_iterations=r["iterations"],
             ours_first_iter_s=r["first_done"] - launched,
             ours_train_return=r["episode_return"],

@@ -12,6 +12,7 @@ import json
 import logging
 
 import jax
+from test_train import _CompileCounter
 
 import ppo_jax
 from ppo_jax import runner
@@ -106,26 +107,13 @@ def test_a_stop_fetches_its_iteration_before_any_further_step(tmp_path, monkeypa
     assert events[-1] == "get"
 
 
-class _CompileThreads(logging.Handler):
-    """Records `(thread name, function name)` of every XLA compile JAX logs."""
-
-    def __init__(self):
-        super().__init__()
-        self.compiles: list[tuple[str, str]] = []
-
-    def emit(self, record):
-        message = record.getMessage()
-        if message.startswith("Compiling "):
-            self.compiles.append((record.threadName, message.split()[1]))
-
-
 def test_update_step_and_evaluator_compile_off_the_main_thread(tmp_path):
     # A fresh run compiles its update step while the main thread builds the state, and its
     # evaluator while the first iterations run; the first evaluation only waits for it.
     config = ppo_jax.make_config(env="pendulum", num_envs=2, unroll_length=8,
                                  num_minibatches=1, num_epochs=1, total_steps=16 * 4,
                                  log_every=2, eval_every=2, eval_episodes=2, seed=5)
-    counter = _CompileThreads()
+    counter = _CompileCounter()
     logger = logging.getLogger("jax")
     logger.addHandler(counter)
     jax.config.update("jax_log_compiles", True)  # for every thread (the context is local)
@@ -136,9 +124,11 @@ def test_update_step_and_evaluator_compile_off_the_main_thread(tmp_path):
         jax.config.update("jax_log_compiles", False)
         logger.removeHandler(counter)
     assert result.status == "finished" and result.final_eval_return is not None
-    names = {name for _, name in counter.compiles}
-    step = [thread for thread, name in counter.compiles if "update_step_fn" in name]
-    evaluator = [thread for thread, name in counter.compiles if "evaluate" in name]
-    assert step == ["ppo-jax-compile"], counter.compiles
-    assert evaluator == ["ppo-jax-compile"], counter.compiles
+    compiles = [(thread, message.split()[1])
+                for thread, message in zip(counter.threads, counter.messages, strict=True)]
+    names = {name for _, name in compiles}
+    step = [thread for thread, name in compiles if "update_step_fn" in name]
+    evaluator = [thread for thread, name in compiles if "evaluate" in name]
+    assert step == ["ppo-jax-compile"], compiles
+    assert evaluator == ["ppo-jax-compile"], compiles
     assert names, "the counter saw no compile at all: it does not work"

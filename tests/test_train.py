@@ -36,14 +36,18 @@ def _trees_equal(a, b):
 
 
 class _CompileCounter(logging.Handler):
+    """The "Compiling ..." messages JAX logs, and the name of the thread of each."""
+
     def __init__(self):
         super().__init__()
         self.messages = []
+        self.threads = []
 
     def emit(self, record):
         message = record.getMessage()
         if message.startswith("Compiling"):
             self.messages.append(message)
+            self.threads.append(record.threadName)
 
 
 # ---------------------------------------------------------------------------------------

@@ -318,13 +318,13 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
     update_step = make_update_step(config)
     if debug_nans:
         update_step = jax.jit(_without_nan_metrics(update_step))
-    # A fresh run compiles its update step from the state's shapes in a thread while the
-    # main thread builds the state (both compile; on a many-core host they overlap).
     init_key = jax.random.PRNGKey(config.seed)
-    early_compile = None if resume else BackgroundCompile(
-        update_step.lower, jax.eval_shape(functools.partial(init, config), init_key))
-    # The fresh state is also the target of a restore: it gives the layout over devices.
-    state, metadata = init(config, init_key), {}
+    early_compile = None
+    if resume:  # the fresh state is the target of the restore: the layout over devices
+        state = init(config, init_key)
+    else:
+        state, early_compile = init_while_compiling(config, init_key, update_step)
+    metadata: dict[str, Any] = {}
     restored = _restore(checkpointer, state, out_dir) if resume else None
     if restored is not None:
         state, metadata = restored
@@ -373,7 +373,7 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
                             f"({iteration} iterations, {iteration * batch_size:,} steps)",
                             important=True)
             return result("finished", 0.0)
-        eval_stream = jax.random.fold_in(jax.random.PRNGKey(config.seed), _EVAL_STREAM)
+        eval_stream = jax.random.fold_in(init_key, _EVAL_STREAM)
         evaluator = make_evaluator(config) if config.eval_every else None
         # The evaluator is first needed `eval_every` iterations in: it compiles in a thread
         # meanwhile (lower+compile fills the cache that `evaluator(...)` then hits).
@@ -602,6 +602,15 @@ class BackgroundCompile:
             raise self._outcome
         assert self._outcome is not None
         return self._outcome
+
+
+def init_while_compiling(config: PPOConfig, key: jax.Array, update_step: Any
+                         ) -> tuple[TrainState, BackgroundCompile]:
+    """`init(config, key)`, while `update_step` compiles in a thread from the state's shapes
+    (both compile; on a many-core host they overlap). Returns the state and the compile."""
+    compiling = BackgroundCompile(update_step.lower,
+                                  jax.eval_shape(functools.partial(init, config), key))
+    return init(config, key), compiling
 
 
 def _first_line(error: BaseException) -> str:
