@@ -10,7 +10,9 @@ Two experiments on the Brax versions of the paper's seven MuJoCo tasks, 1M env s
   ``jax.jit(jax.vmap(train))`` program over stacked keys, ``Hyperparams`` and betas.
 - ``compare``: PPO (clip 0.2) against vanilla policy gradient (objective ``pg``, one epoch
   of minibatch steps) and A2C (objective ``pg``, one full-batch gradient step per batch).
-  Epochs and minibatches are static, so these are three programs per task, seeds vmapped.
+  Epochs and minibatches are static, so each algorithm is a group of its own; the groups
+  of a task share one program and its rollouts (``make_grouped_train``), beside the task's
+  Table 1 lanes when those still have to run (``--no-fuse``: one program per algorithm).
   PPO's runs are taken from Table 1's ``clip_0.2`` lanes when those exist with the same
   shapes (``clip_kl`` with eps 0.2 and beta 0 is the clip objective); ``--no-reuse-ppo``
   runs them anew.
@@ -31,8 +33,10 @@ Per task, scores are shifted and scaled so random = 0 and the best setting (mean
 = 1; a setting's score is the mean over its 21 normalised runs.
 
 The work is a list of jobs, one compiled program each: ``table1:<task>`` (33 lanes),
-``random:<task>`` and ``compare:<task>:<algorithm>`` (3 lanes). Each job's results are saved
-under ``OUT/raw/`` as it finishes and reused by any later call with the same shapes
+``random:<task>`` and ``compare:<task>:<algorithm>[+<algorithm>...]`` (3 lanes an
+algorithm); ``table1:<task>:<algorithm>+...`` runs those algorithms' lanes beside Table 1's.
+Each part of a job (Table 1, one algorithm, the random policy) is saved under ``OUT/raw/``
+as the job finishes and reused by any later call with the same shapes
 (``--resume DIR`` also reads ``DIR/raw``), so the GPU work can be split over several commands,
 and ``--time-budget`` starts no job whose estimate would pass it. ``--workers N`` runs the
 jobs in N child processes that take them, longest estimate first, from one shared list;
@@ -295,25 +299,39 @@ def lane_inputs(config: ppo_jax.PPOConfig, settings: list[str], seeds: tuple[int
     return keys, hyper, kl_beta
 
 
-def run_lanes(config: ppo_jax.PPOConfig, keys: jax.Array, hyper: Any = None,
-              kl_beta: Any = None) -> dict[str, Any]:
-    """Compiles and runs `jax.jit(jax.vmap(make_train(config)))` over the stacked lanes.
+class Group(NamedTuple):
+    """The lanes of one static config in a lanes program."""
+
+    config: ppo_jax.PPOConfig
+    keys: jax.Array
+    hyper: Any = None      # stacked `Hyperparams`, or None for the config's
+    kl_beta: Any = None    # stacked starting betas, or None for the config's
+
+
+def run_lanes(groups: list[Group]) -> list[dict[str, Any]]:
+    """Compiles and runs `jax.jit(make_grouped_train(...))` over the groups' stacked lanes.
+
+    All lanes share each iteration's rollout; each group runs its own SGD phase (one group
+    computes exactly `jax.jit(jax.vmap(make_train(config)))`).
 
     Returns:
-      Per-lane `[lanes, iterations]` numpy arrays of the episode sums and diagnostics, and
-      the compile and run seconds.
+      Per group, per-lane `[lanes, iterations]` numpy arrays of the episode sums and
+      diagnostics, and the whole program's compile and run seconds.
     """
-    train = jax.jit(jax.vmap(ppo_jax.make_train(config)))
+    train = jax.jit(ppo_jax.make_grouped_train([group.config for group in groups]))
+    inputs = ([group.keys for group in groups], [group.hyper for group in groups],
+              [group.kl_beta for group in groups])
     start = time.perf_counter()
-    compiled = train.lower(keys, hyper, kl_beta).compile()
+    compiled = train.lower(*inputs).compile()
     compile_s = time.perf_counter() - start
     start = time.perf_counter()
-    _, metrics = compiled(keys, hyper, kl_beta)
+    outputs = compiled(*inputs)
     keep = ("episode_return_sum", "episodes", "kl_final", "kl_beta", "clip_fraction",
             "nan_episodes")
-    out = {name: np.asarray(jax.device_get(metrics[name]), np.float64) for name in keep}
+    results = [{name: np.asarray(jax.device_get(metrics[name]), np.float64) for name in keep}
+               for _, metrics in outputs]
     run_s = time.perf_counter() - start
-    return {**out, "compile_s": compile_s, "run_s": run_s}
+    return [{**result, "compile_s": compile_s, "run_s": run_s} for result in results]
 
 
 def random_policy_returns(config: ppo_jax.PPOConfig, key: jax.Array, num_episodes: int
@@ -422,8 +440,13 @@ def lanes_result(spec: RunSpec, config: ppo_jax.PPOConfig, names: list[str],
 # ----------------------------------------------------------------------------- jobs
 
 class Job(NamedTuple):
-    """One compiled program: a task's Table 1 lanes, one comparison algorithm, or the random
-    policy. Each is run once, saved under OUT/raw, and reused by every later call."""
+    """One compiled program: a task's Table 1 lanes, its comparison algorithms, or the
+    random policy. Its parts are saved under OUT/raw, each on its own, and reused by every
+    later call.
+
+    `algorithm` names one algorithm or several joined by "+": the comparison's algorithms
+    of a task run as groups of one program (`make_grouped_train`), sharing its rollouts,
+    and a "table1" job with algorithms runs them beside its 33 lanes."""
 
     kind: str                   # "table1", "compare" or "random"
     task: str
@@ -438,8 +461,25 @@ class Job(NamedTuple):
         return cls(kind, task, rest[0] if rest else None)
 
     @property
+    def algorithms(self) -> list[str]:
+        return self.algorithm.split("+") if self.algorithm else []
+
+    @property
+    def parts(self) -> list[Job]:
+        """The single results this program makes, one cache file each."""
+        if self.kind == "random":
+            return [self]
+        head = [Job("table1", self.task)] if self.kind == "table1" else []
+        return head + [Job("compare", self.task, name) for name in self.algorithms]
+
+    @property
     def cache_name(self) -> str:
         return "__".join(part for part in self if part)
+
+
+def is_done(args: argparse.Namespace, cache: Cache, job: Job) -> bool:
+    return all(cache.load(part.cache_name, job_spec(args, part)) is not None
+               for part in job.parts)
 
 
 def job_spec(args: argparse.Namespace, job: Job) -> dict[str, Any]:
@@ -467,40 +507,51 @@ def estimate_seconds(args: argparse.Namespace, job: Job) -> float | None:
     if job.kind == "random":
         length = spec.episode_length or 1000
         return length * RATE_REFERENCE_ENVS / rate + EST_RANDOM_COMPILE_S
+    lanes = sgd_steps = 0  # over the program's groups, whose SGD phases run one after another
     if job.kind == "table1":
-        lanes, epochs, minibatches = len(args.settings) * len(spec.seeds), 10, None
-    else:
-        config = task_config(spec, **ALGORITHMS[job.algorithm])
-        lanes, epochs, minibatches = len(spec.seeds), config.num_epochs, config.num_minibatches
-    minibatches = minibatches or spec.horizon // spec.minibatch_size
+        lanes += len(args.settings) * len(spec.seeds)
+        sgd_steps += 10 * (spec.horizon // spec.minibatch_size)
+    for algorithm in job.algorithms:
+        config = task_config(spec, **ALGORITHMS[algorithm])
+        lanes += len(spec.seeds)
+        sgd_steps += config.num_epochs * config.num_minibatches
     iterations = max(1, math.ceil(spec.steps / spec.horizon))
     batch_envs = max(lanes * spec.num_envs, RATE_REFERENCE_ENVS)
     seconds = iterations * (spec.horizon // spec.num_envs) * batch_envs / rate
-    return seconds + iterations * epochs * minibatches * EST_SGD_STEP_S + EST_COMPILE_S
+    return seconds + iterations * sgd_steps * EST_SGD_STEP_S + EST_COMPILE_S
 
 
-def run_job(args: argparse.Namespace, job: Job) -> dict[str, Any]:
-    """Compiles and runs one job on this process's device; returns its results."""
+def run_job(args: argparse.Namespace, job: Job) -> dict[str, dict[str, Any]]:
+    """Compiles and runs one job on this process's device; returns its parts' results,
+    by cache name."""
     spec = make_spec(args, job.task)
     start, started_at = time.perf_counter(), time.time()
     if job.kind == "random":
         returns = random_policy_returns(task_config(spec), jax.random.PRNGKey(12345),
                                         args.random_episodes)
-        data = {"score": float(np.mean(returns)), "returns": returns.tolist()}
-    elif job.kind == "table1":
-        config = task_config(spec)
-        keys, hyper, kl_beta = lane_inputs(config, args.settings, spec.seeds)
-        result = run_lanes(config, keys, hyper, kl_beta)
-        data = lanes_result(spec, config, args.settings, result, args.last_episodes,
-                            args.curve_points)
+        parts = {job.cache_name: {"score": float(np.mean(returns)),
+                                  "returns": returns.tolist()}}
     else:
-        config = task_config(spec, **ALGORITHMS[job.algorithm])
-        keys = jnp.stack([jax.random.PRNGKey(seed) for seed in spec.seeds])
-        result = run_lanes(config, keys)
-        data = lanes_result(spec, config, [job.algorithm], result, args.last_episodes,
-                            args.curve_points)
-    return {"spec": job_spec(args, job), **data, "wall_s": time.perf_counter() - start,
-            "started_at": started_at, "ended_at": time.time(), "device": device_name()}
+        groups, names = [], []
+        if job.kind == "table1":
+            config = task_config(spec)
+            groups.append(Group(config, *lane_inputs(config, args.settings, spec.seeds)))
+            names.append(args.settings)
+        seed_keys = jnp.stack([jax.random.PRNGKey(seed) for seed in spec.seeds])
+        for algorithm in job.algorithms:
+            groups.append(Group(task_config(spec, **ALGORITHMS[algorithm]), seed_keys))
+            names.append([algorithm])
+        results = run_lanes(groups)
+        parts = {part.cache_name: lanes_result(spec, group.config, part_names, result,
+                                               args.last_episodes, args.curve_points)
+                 for part, group, part_names, result
+                 in zip(job.parts, groups, names, results, strict=True)}
+    shared = {"wall_s": time.perf_counter() - start, "started_at": started_at,
+              "ended_at": time.time(), "device": device_name()}
+    if len(job.parts) > 1:
+        shared["program"] = str(job)  # the parts' times are those of the whole program
+    return {part.cache_name: {"spec": job_spec(args, part), **parts[part.cache_name], **shared}
+            for part in job.parts}
 
 
 def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
@@ -508,7 +559,7 @@ def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
     """Runs the jobs not cached yet, in order; returns those left out by the time budget."""
     skipped = []
     for job in jobs:
-        if cache.load(job.cache_name, job_spec(args, job)) is not None:
+        if is_done(args, cache, job):
             continue
         estimate = estimate_seconds(args, job)
         if deadline is not None and time.time() + (estimate or 0.0) > deadline:
@@ -520,8 +571,10 @@ def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
             continue  # another worker has it
         note = f" (estimate on an H100: {estimate:.0f} s)" if estimate else ""
         print(f"[{job}] running{note} ...", flush=True)
-        data = run_job(args, job)
-        cache.save(job.cache_name, data)
+        parts = run_job(args, job)
+        for name, part in parts.items():
+            cache.save(name, part)
+        data = next(iter(parts.values()))
         timing = (f"compile {data['compile_s']:.1f} s, run {data['run_s']:.1f} s, "
                   f"{data['sps'] / 1e3:.0f}k env steps/s" if "sps" in data
                   else f"score {data['score']:.1f}")
@@ -530,23 +583,37 @@ def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
 
 
 def planned_jobs(args: argparse.Namespace, cache: Cache) -> list[Job]:
-    """Every job the experiments need: Table 1 and random per task, then the comparison's
-    algorithms (PPO left out where Table 1's clip_0.2 lanes serve)."""
+    """The jobs the experiments need, Table 1's and the random policy's first.
+
+    Per task: its Table 1 program, its random policy, and the comparison's algorithms
+    without results yet (PPO left out where Table 1's clip_0.2 lanes serve). Those
+    algorithms run as groups of one program (unless `--no-fuse`: one program each), beside
+    the task's Table 1 lanes when that program still has to run; the env step of a few
+    lanes is latency-bound, so the extra lanes cost little.
+    """
     jobs: list[Job] = []
+    later: list[Job] = []
     table1 = args.experiment in ("table1", "both")
     compare = args.experiment in ("compare", "both")
+    reuse = args.reuse_ppo and "clip_0.2" in args.settings
     for task in args.tasks:  # a task's Table 1 is of use only with its random score
-        jobs += [Job("table1", task)] if table1 else []
+        missing = []
+        for algorithm in args.algorithms if compare else []:
+            if algorithm == "ppo_clip" and reuse and (
+                    table1 or _ppo_from_table1(args, cache, task) is not None):
+                continue
+            if not is_done(args, cache, Job("compare", task, algorithm)):
+                missing.append(algorithm)
+        if table1:
+            fuse = args.fuse and missing and not is_done(args, cache, Job("table1", task))
+            jobs.append(Job("table1", task, "+".join(missing) if fuse else None))
+            missing = [] if fuse else missing
         jobs.append(Job("random", task))
-    if compare:
-        reuse = args.reuse_ppo and "clip_0.2" in args.settings
-        for task in args.tasks:
-            for algorithm in args.algorithms:
-                if algorithm == "ppo_clip" and reuse and (
-                        table1 or _ppo_from_table1(args, cache, task) is not None):
-                    continue
-                jobs.append(Job("compare", task, algorithm))
-    return jobs
+        if args.fuse and missing:
+            later.append(Job("compare", task, "+".join(missing)))
+        else:
+            later += [Job("compare", task, algorithm) for algorithm in missing]
+    return jobs + later
 
 
 def assign_workers(args: argparse.Namespace, jobs: list[Job], workers: int
@@ -600,7 +667,7 @@ def run_workers(args: argparse.Namespace, cache: Cache, jobs: list[Job]) -> None
     child that finishes early takes the next job; children on one GPU overlap one's compile
     and host work with another's GPU work.
     """
-    todo = [job for job in jobs if cache.load(job.cache_name, job_spec(args, job)) is None]
+    todo = [job for job in jobs if not is_done(args, cache, job)]
     workers = min(args.workers, len(todo))
     gpus = args.gpus or args.workers
     logs, claims = args.out / "logs", args.out / "claims"
@@ -971,7 +1038,7 @@ def plot_figure3(curves: dict[str, dict[str, Any]], random_scores: dict[str, flo
     columns = min(4, len(tasks))
     rows = math.ceil(len(tasks) / columns)
     figure, axes = plt.subplots(rows, columns, figsize=(4 * columns, 3.2 * rows), squeeze=False)
-    for axis, task in zip(axes.flat, tasks, strict=False):  # spare axes stay empty
+    for axis, task in zip(axes.flat, tasks, strict=True):  # spare axes stay empty
         for algorithm, curve in curves[task].items():
             steps = np.asarray(curve["steps"])
             values = np.array([[np.nan if v is None else v for v in seed]
@@ -1047,6 +1114,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--fresh", action="store_true", help="ignore cached task results")
     parser.add_argument("--no-reuse-ppo", dest="reuse_ppo", action="store_false",
                         help="run the comparison's PPO instead of taking Table 1's clip_0.2")
+    parser.add_argument("--no-fuse", dest="fuse", action="store_false",
+                        help="one program per comparison algorithm, none beside Table 1's "
+                        "lanes (by default a task's algorithms share one program's rollouts)")
     parser.add_argument("--time-budget", type=float, help="seconds: start no task program "
                         "whose estimate would end past it (rerun to continue)")
     parser.add_argument("--dry-run", action="store_true",
@@ -1110,22 +1180,22 @@ def make_spec(args: argparse.Namespace, task: str) -> RunSpec:
 
 def print_estimate(args: argparse.Namespace, jobs: list[Job]) -> float:
     """Prints each job's estimated GPU seconds (and the per-worker plan); returns the total."""
-    print(f"{'job':<50} {'backend':<12} {'lanes':>5} {'est. s':>8}")
+    print(f"{'job':<56} {'backend':<12} {'lanes':>5} {'est. s':>8}")
     total = 0.0
     for job in jobs:
         seconds = estimate_seconds(args, job)
         total += seconds or 0.0
-        lanes = {"table1": len(args.settings) * args.seeds, "random": args.random_episodes
-                 }.get(job.kind, args.seeds)
-        print(f"{str(job):<50} {make_spec(args, job.task).backend or 'own':<12} {lanes:>5} "
+        lanes = sum({"table1": len(args.settings) * args.seeds, "random": args.random_episodes
+                     }.get(part.kind, args.seeds) for part in job.parts)
+        print(f"{str(job):<56} {make_spec(args, job.task).backend or 'own':<12} {lanes:>5} "
               f"{_fmt(seconds, 0):>8}")
-    print(f"{'total on one GPU':<69} {total:>8.0f}  (~{total / 60:.1f} min)")
+    print(f"{'total on one GPU':<75} {total:>8.0f}  (~{total / 60:.1f} min)")
     if args.workers > 1:
         queues = assign_workers(args, jobs, args.workers)
         longest = max(sum(estimate_seconds(args, j) or 10.0 for j in q) for q in queues)
         for index, queue in enumerate(queues):
             print(f"  worker {index}: {', '.join(map(str, queue))}")
-        print(f"{f'longest of {len(queues)} workers (if each had its own GPU)':<69} "
+        print(f"{f'longest of {len(queues)} workers (if each had its own GPU)':<75} "
               f"{longest:>8.0f}  "
               f"(~{longest / 60:.1f} min)")
     print(f"(env rates of issue 4 at 2112 envs; assumed: SGD step {EST_SGD_STEP_S * 1e3:.2f} ms,"
@@ -1163,7 +1233,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     jobs = planned_jobs(args, cache)
     if args.dry_run:
-        print_estimate(args, jobs)
+        todo = [job for job in jobs if not is_done(args, cache, job)]
+        if len(todo) < len(jobs):
+            print(f"{len(jobs) - len(todo)} of the {len(jobs)} jobs have results already")
+        print_estimate(args, todo)
         return 0
     args.out.mkdir(parents=True, exist_ok=True)
     skipped: list[Job] = []
@@ -1180,7 +1253,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.experiment in ("compare", "both"):
         compare = write_compare(args, collect_compare(args, cache), args.out, process_start)
     print_summary(table1, compare)
-    missing = [job for job in jobs if cache.load(job.cache_name, job_spec(args, job)) is None]
+    missing = [job for job in jobs if not is_done(args, cache, job)]
     if skipped or missing:
         print(f"\nNot finished: {', '.join(map(str, missing or skipped))}; rerun the same "
               "command (with --resume DIR for results fetched into DIR) to continue.")

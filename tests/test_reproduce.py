@@ -216,18 +216,40 @@ def test_table1_settings_and_paper_scores_match_the_issue():
 def test_dry_run_prints_an_estimate(capsys, tmp_path):
     assert repro.main(["--dry-run", "--workers", "8", "--out", str(tmp_path / "out")]) == 0
     out = capsys.readouterr().out
-    assert "table1:brax/halfcheetah" in out and "total on one GPU" in out
-    assert "compare:brax/hopper:a2c" in out and "compare:brax/hopper:ppo_clip" not in out
-    assert "longest of 8 workers" in out
+    assert "total on one GPU" in out and "longest of 8 workers" in out
+    # The comparison's algorithms run beside each task's Table 1 lanes; PPO is Table 1's.
+    assert "table1:brax/hopper:vanilla_pg+a2c " in out and "ppo_clip" not in out
+    assert "compare:" not in out
     assert not (tmp_path / "out").exists()  # a dry run writes nothing
+    assert repro.main(["--dry-run", "--no-fuse", "--out", str(tmp_path / "out")]) == 0
+    out = capsys.readouterr().out
+    assert "table1:brax/hopper " in out and "compare:brax/hopper:a2c " in out
+
+
+def test_finished_table1_leaves_one_comparison_program_per_task(tmp_path):
+    args = repro.parse_args(["--out", str(tmp_path), "--tasks", "brax/hopper,brax/reacher"])
+    cache = repro.Cache(tmp_path, [], False)
+    cache.save("table1__brax_hopper", {"spec": repro.job_spec(args, repro.Job("table1",
+                                                                            "brax/hopper"))})
+    cache.save("compare__brax_reacher__a2c",
+               {"spec": repro.job_spec(args, repro.Job("compare", "brax/reacher", "a2c"))})
+    jobs = [str(job) for job in repro.planned_jobs(args, cache)]
+    assert jobs == ["table1:brax/hopper", "random:brax/hopper",
+                    "table1:brax/reacher:vanilla_pg", "random:brax/reacher",
+                    "compare:brax/hopper:vanilla_pg+a2c"]
+    assert repro.is_done(args, cache, repro.Job("table1", "brax/hopper"))
+    assert not repro.is_done(args, cache, repro.Job("table1", "brax/reacher", "a2c"))
+    parts = repro.Job.parse("table1:brax/reacher:vanilla_pg+a2c").parts
+    assert [str(part) for part in parts] == [
+        "table1:brax/reacher", "compare:brax/reacher:vanilla_pg", "compare:brax/reacher:a2c"]
 
 
 def test_workers_get_the_longest_jobs_first():
     args = repro.parse_args(["--out", "unused"])
     jobs = repro.planned_jobs(args, repro.Cache(pathlib.Path("unused"), [], False))
-    queues = repro.assign_workers(args, jobs, 8)
+    queues = repro.assign_workers(args, jobs, 4)
     assert sorted(map(str, sum(queues, []))) == sorted(map(str, jobs))
-    assert str(queues[0][0]) == "table1:brax/halfcheetah"
+    assert str(queues[0][0]) == "table1:brax/halfcheetah:vanilla_pg+a2c"
     order = [job.kind for job in repro._longest_first(args, jobs)]
     assert order == sorted(order, key=lambda kind: kind == "compare")  # Table 1's jobs first
     loads = [sum(repro.estimate_seconds(args, job) for job in queue) for queue in queues]

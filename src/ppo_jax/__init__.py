@@ -21,6 +21,7 @@ from ppo_jax.runner import train_and_log
 from ppo_jax.train import (
     TrainState,
     init,
+    make_grouped_train,
     make_train,
     make_update_step,
     ppo_update,
@@ -29,6 +30,7 @@ from ppo_jax.train import (
 
 __all__ = [
     "PRESETS", "Hyperparams", "PPOConfig", "TrainState", "Transition", "adapt_kl_beta", "gae",
-    "init", "load_policy", "make_config", "make_train", "make_update_step", "policy_loss",
-    "ppo_update", "ppo_update_fn", "rewards_to_go", "train_and_log", "value_loss",
+    "init", "load_policy", "make_config", "make_grouped_train", "make_train",
+    "make_update_step", "policy_loss", "ppo_update", "ppo_update_fn", "rewards_to_go",
+    "train_and_log", "value_loss",
 ]

@@ -8,7 +8,8 @@ Names: our own envs (`pendulum`, `cartpole`, ...; see `ppo_jax.envs`) and Brax's
 - `NanGuard`: a step whose observation or reward is not finite ends the episode as
   terminated, with zero reward and a zero final observation, and is counted;
 - `EpisodeLimit`: ends an episode at the time limit and marks it as a truncation, kept apart
-  from termination (`info["truncation"]`);
+  from termination (`info["truncation"]`); it also clears `done` before each step, since
+  Brax's envs that cannot terminate pass the incoming `done` through;
 - `AutoReset`: restarts finished episodes from a fresh random start (`"random"`), from a
   start redrawn once per rollout (`"rollout"`) or from the env slot's first state
   (`"cached"`), and keeps the true final observation in
@@ -156,7 +157,10 @@ class EpisodeLimit(Wrapper):
                              info=info)
 
     def step(self, state: State, action: jax.Array) -> State:
-        state = self.env.step(state, action)
+        # Every step starts not done. Brax's envs that never terminate (halfcheetah, reacher,
+        # ...) return the incoming `done` unchanged, so the 1 of an episode end would
+        # otherwise end every later step as well.
+        state = self.env.step(state.replace(done=jnp.zeros_like(state.done)), action)
         steps = state.info["steps"] + 1
         terminated = _as_float(state.done)
         truncated = jnp.where(steps >= self.episode_length, 1.0 - terminated, 0.0)

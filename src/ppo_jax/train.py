@@ -307,12 +307,15 @@ def _scale_rewards(state: TrainState, batch: Transition, config: PPOConfig,
     return scaled, state.replace(return_stats=return_stats, discounted_return=discounted)
 
 
-def update_step_fn(state: TrainState, config: PPOConfig, *, env: Env | None = None,
-                   networks: Networks | None = None, mesh: Mesh | None = None
-                   ) -> tuple[TrainState, dict[str, jax.Array]]:
-    """One PPO iteration (not jitted): rollout, reward scaling, `ppo_update_fn`."""
-    env = _env(config) if env is None else env
-    networks = make_networks(config, env.action_size) if networks is None else networks
+def collect_fn(state: TrainState, config: PPOConfig, *, env: Env, networks: Networks,
+               mesh: Mesh | None = None
+               ) -> tuple[TrainState, Transition, EpisodeSums, jax.Array]:
+    """The acting half of one iteration (not jitted): T steps of rollout, reward scaling.
+
+    Returns:
+      The state with the env state, key and reward statistics moved on; the batch with the
+      rewards to learn from (scaled); the finished episodes' sums; the mean raw reward.
+    """
     low, high = environments.action_range(env)
     key, rollout_key = jax.random.split(state.key)
 
@@ -327,11 +330,29 @@ def update_step_fn(state: TrainState, config: PPOConfig, *, env: Env | None = No
     state = state.replace(env_state=env_state, key=key)
     batch = sharding.constrain_batch(batch, mesh, axis=1)
     rewards, state = _scale_rewards(state, batch, config)
-    state, metrics = ppo_update_fn(state, batch._replace(rewards=rewards), config,
-                                   networks=networks, mesh=mesh)
-    metrics.update(_episode_metrics(sums), reward_mean=jnp.mean(batch.rewards),
+    return state, batch._replace(rewards=rewards), sums, jnp.mean(batch.rewards)
+
+
+def learn_fn(state: TrainState, batch: Transition, sums: EpisodeSums, reward_mean: jax.Array,
+             config: PPOConfig, *, networks: Networks, mesh: Mesh | None = None
+             ) -> tuple[TrainState, dict[str, jax.Array]]:
+    """The learning half of one iteration (not jitted): `ppo_update_fn` on what
+    `collect_fn` returned, and the iteration's metrics."""
+    state, metrics = ppo_update_fn(state, batch, config, networks=networks, mesh=mesh)
+    metrics.update(_episode_metrics(sums), reward_mean=reward_mean,
                    **_finite_flags(state, metrics))
     return state, metrics
+
+
+def update_step_fn(state: TrainState, config: PPOConfig, *, env: Env | None = None,
+                   networks: Networks | None = None, mesh: Mesh | None = None
+                   ) -> tuple[TrainState, dict[str, jax.Array]]:
+    """One PPO iteration (not jitted): `collect_fn` (rollout, reward scaling), then
+    `learn_fn` (`ppo_update_fn` and the metrics)."""
+    env = _env(config) if env is None else env
+    networks = make_networks(config, env.action_size) if networks is None else networks
+    collected = collect_fn(state, config, env=env, networks=networks, mesh=mesh)
+    return learn_fn(*collected, config, networks=networks, mesh=mesh)
 
 
 def _finite_flags(state: TrainState, metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
@@ -403,5 +424,110 @@ def make_train(config: PPOConfig) -> Any:
               kl_beta: jax.Array | None = None):
         state = _init_state(config, key, hyper, kl_beta)
         return jax.lax.scan(lambda s, _: step(s), state, None, length=config.num_iterations)
+
+    return train
+
+
+# The config fields the acting half of an iteration and the train state's layout depend on:
+# groups of `make_grouped_train` must agree on them (they may differ in the rest, e.g. the
+# objective, epochs and minibatches of the SGD phase).
+ROLLOUT_FIELDS = ("env", "backend", "episode_length", "reset", "nan_termination", "num_envs",
+                  "unroll_length", "total_steps", "normalize_observations", "obs_clip",
+                  "normalize_rewards", "reward_clip", "squash", "policy_hidden",
+                  "value_hidden", "activation", "policy_std", "min_std", "init_log_std",
+                  "kernel_init")
+
+
+def _check_groups(configs: tuple[PPOConfig, ...]) -> None:
+    if not configs:
+        raise ValueError("make_grouped_train: needs at least one config")
+    first = configs[0]
+    for index, config in enumerate(configs[1:], 1):
+        differ = [name for name in ROLLOUT_FIELDS
+                  if getattr(config, name) != getattr(first, name)]
+        if differ:
+            raise ValueError(f"make_grouped_train: group {index} differs from group 0 in "
+                             f"{', '.join(differ)}; groups share one rollout and may differ "
+                             "only in the SGD phase")
+    if any(config.devices not in (None, 1) for config in configs):
+        raise ValueError("make_grouped_train: runs on one device; set devices=1 (or None)")
+
+
+def make_grouped_train(configs: Any) -> Any:
+    """Several groups of runs as one program whose runs share each iteration's rollout.
+
+    `make_train` vmaps over traced values only; runs whose SGD phase differs statically
+    (objective, epochs, minibatches) need programs of their own, and where the env step is
+    latency-bound (few envs a run) each such program pays the whole rollout time again.
+    Here every group's runs step their envs in one vmapped rollout per iteration, then each
+    group runs its own (vmapped) `learn_fn`. Every run computes exactly what it would alone.
+
+        train = jax.jit(make_grouped_train([ppo_config, pg_config]))
+        (ppo_states, ppo_metrics), (pg_states, pg_metrics) = train([keys_a, keys_b])
+
+    Args:
+      configs: one config per group; they agree on `ROLLOUT_FIELDS`.
+
+    Returns:
+      `train(keys, hypers=None, kl_betas=None)`: per group a `[lanes]` stack of keys and
+      optionally of `Hyperparams` and starting betas (a list, one entry per group, None
+      entries for the defaults); returns per group `(states, metrics)`, the states stacked
+      `[lanes]` and the metrics `[lanes, iterations]` as from `jax.vmap(make_train(c))`.
+    """
+    configs = tuple(configs)
+    _check_groups(configs)
+    env = _env(configs[0])
+    networks = [make_networks(config, env.action_size) for config in configs]
+    collect = jax.vmap(functools.partial(collect_fn, config=configs[0], env=env,
+                                         networks=networks[0]))
+    learners = [jax.vmap(functools.partial(learn_fn, config=config, networks=nets))
+                for config, nets in zip(configs, networks, strict=True)]
+
+    def train(keys: Any, hypers: Any = None, kl_betas: Any = None) -> list[Any]:
+        count = len(configs)
+        hypers = [None] * count if hypers is None else list(hypers)
+        kl_betas = [None] * count if kl_betas is None else list(kl_betas)
+        if not len(keys) == len(hypers) == len(kl_betas) == count:
+            raise ValueError(f"make_grouped_train: {count} groups but {len(keys)} key "
+                             f"stacks, {len(hypers)} hypers, {len(kl_betas)} kl_betas")
+        states = [jax.vmap(functools.partial(_init_state, config))(key, hyper, beta)
+                  for config, key, hyper, beta
+                  in zip(configs, keys, hypers, kl_betas, strict=True)]
+        layouts = [(jax.tree.structure(state),
+                    [(x.shape[1:], x.dtype) for x in jax.tree.leaves(state)])
+                   for state in states]
+        for index, layout in enumerate(layouts[1:], 1):
+            if layout != layouts[0]:
+                raise ValueError(f"make_grouped_train: group {index}'s train state has "
+                                 "another layout than group 0's")
+        sizes = [int(key.shape[0]) for key in keys]
+        bounds = [sum(sizes[:i]) for i in range(count + 1)]
+        group_of_lane = jnp.repeat(jnp.arange(count), jnp.asarray(sizes),
+                                   total_repeat_length=bounds[-1])
+
+        def iteration(state, _):
+            collected = collect(state)
+            new_state, metrics = None, []
+            for index, learn in enumerate(learners):
+                # Every group's SGD runs on every lane and each lane keeps its own group's
+                # result: slicing the lanes apart inside the loop deadlocked XLA's CPU
+                # runtime (jax 0.10.2, 2 cores: 4 lanes then 2, at 0% CPU; 2 then 4 ran).
+                # The extra lanes are wide, not longer, work: the SGD steps stay sequential.
+                group_state, metric = learn(*collected)
+                mine = group_of_lane == index
+                new_state = group_state if new_state is None else jax.tree.map(
+                    lambda new, old, mine=mine: jnp.where(
+                        mine.reshape(mine.shape + (1,) * (new.ndim - 1)), new, old),
+                    group_state, new_state)
+                metrics.append(metric)
+            return new_state, metrics
+
+        joined = jax.tree.map(lambda *xs: jnp.concatenate(xs), *states)
+        state, metrics = jax.lax.scan(iteration, joined, None,
+                                      length=configs[0].num_iterations)
+        return [(jax.tree.map(lambda x, i=index: x[bounds[i]:bounds[i + 1]], state),
+                 jax.tree.map(lambda x, i=index: jnp.swapaxes(x, 0, 1)[bounds[i]:bounds[i + 1]],
+                              metric))
+                for index, metric in enumerate(metrics)]
 
     return train
