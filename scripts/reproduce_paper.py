@@ -38,7 +38,8 @@ algorithm); ``table1:<task>:<algorithm>+...`` runs those algorithms' lanes besid
 Each part of a job (Table 1, one algorithm, the random policy) is saved under ``OUT/raw/``
 as the job finishes and reused by any later call with the same shapes
 (``--resume DIR`` also reads ``DIR/raw``), so the GPU work can be split over several commands,
-and ``--time-budget`` starts no job whose estimate would pass it. ``--workers N`` runs the
+and ``--time-budget`` starts no job whose estimate would pass it. Each job's program builds
+and compiles in a thread while the job before it runs. ``--workers N`` runs the
 jobs in N child processes that take them, longest estimate first, from one shared list;
 child i runs on GPU i mod ``--gpus`` (default: one GPU per child), so several children can
 share one GPU and hide each other's compiles. The tables are built from whatever tasks are
@@ -62,7 +63,6 @@ of a staged Table 1, repeated with the returned results/ copied back until it sa
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import math
 import os
@@ -73,38 +73,12 @@ import tempfile
 import time
 from typing import Any, NamedTuple
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-def _installed(module: str) -> bool:
-    try:
-        return importlib.util.find_spec(module) is not None
-    except ModuleNotFoundError:  # a missing parent package
-        return False
-
-
-def _avoid_cpu_scheduler_deadlock() -> None:
-    """Turns off XLA's concurrency-optimised CPU scheduler on machines without CUDA.
-
-    With it (jax 0.10.2, 2 cores), some vmapped runs deadlock at 0% CPU: 4 lanes of
-    point_reach x 4096 steps hang, 3 lanes or 512 steps do not. Set before JAX starts its
-    backend; GPU machines are left alone (an XLA flag it does not know would abort there).
-    """
-    flag = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
-    cuda = any(_installed(name) for name in ("jax_cuda12_plugin", "jax_cuda13_plugin",
-                                             "jax_plugins.xla_cuda12",
-                                             "jax_plugins.xla_cuda13"))
-    if not cuda and flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flag}".strip()
-
-
-if __name__ == "__main__":  # not on import (tests), where JAX may already be running
-    _avoid_cpu_scheduler_deadlock()
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-import ppo_jax  # noqa: E402
-from ppo_jax import environments  # noqa: E402
+import ppo_jax  # on import, turns off XLA's CPU scheduler that deadlocks (see _xla_flags)
+from ppo_jax import environments, runner
 
 PAPER_TASKS = ("brax/halfcheetah", "brax/hopper", "brax/inverted_double_pendulum",
                "brax/inverted_pendulum", "brax/reacher", "brax/swimmer", "brax/walker2d")
@@ -308,35 +282,29 @@ class Group(NamedTuple):
     kl_beta: Any = None    # stacked starting betas, or None for the config's
 
 
-def run_lanes(groups: list[Group]) -> list[dict[str, Any]]:
-    """Compiles and runs `jax.jit(make_grouped_train(...))` over the groups' stacked lanes.
+def lanes_program(groups: list[Group]) -> tuple[Any, tuple[Any, ...]]:
+    """`jax.jit(make_grouped_train(...))` over the groups' stacked lanes, and its inputs.
 
     All lanes share each iteration's rollout; each group runs its own SGD phase (one group
     computes exactly `jax.jit(jax.vmap(make_train(config)))`).
-
-    Returns:
-      Per group, per-lane `[lanes, iterations]` numpy arrays of the episode sums and
-      diagnostics, and the whole program's compile and run seconds.
     """
     train = jax.jit(ppo_jax.make_grouped_train([group.config for group in groups]))
     inputs = ([group.keys for group in groups], [group.hyper for group in groups],
               [group.kl_beta for group in groups])
-    start = time.perf_counter()
-    compiled = train.lower(*inputs).compile()
-    compile_s = time.perf_counter() - start
-    start = time.perf_counter()
-    outputs = compiled(*inputs)
+    return train, inputs
+
+
+def lanes_metrics(outputs: list[Any]) -> list[dict[str, np.ndarray]]:
+    """Per group, the per-lane `[lanes, iterations]` episode sums and diagnostics."""
     keep = ("episode_return_sum", "episodes", "kl_final", "kl_beta", "clip_fraction",
             "nan_episodes")
-    results = [{name: np.asarray(jax.device_get(metrics[name]), np.float64) for name in keep}
-               for _, metrics in outputs]
-    run_s = time.perf_counter() - start
-    return [{**result, "compile_s": compile_s, "run_s": run_s} for result in results]
+    return [{name: np.asarray(jax.device_get(metrics[name]), np.float64) for name in keep}
+            for _, metrics in outputs]
 
 
-def random_policy_returns(config: ppo_jax.PPOConfig, key: jax.Array, num_episodes: int
-                          ) -> np.ndarray:
-    """Returns of `num_episodes` episodes of uniformly random actions in the action range."""
+def random_policy_program(config: ppo_jax.PPOConfig, num_episodes: int) -> Any:
+    """The jitted `key -> returns` of `num_episodes` episodes of uniformly random actions in
+    the env's action range (each episode its own env slot; the first episode's return)."""
     env = environments.make_env_from_config(config)
     low, high = environments.action_range(env)
     length = config.episode_length or environments.default_episode_length(env.unwrapped)
@@ -358,7 +326,7 @@ def random_policy_returns(config: ppo_jax.PPOConfig, key: jax.Array, num_episode
         (_, returns, _), _ = jax.lax.scan(one_step, carry, jax.random.split(act_key, length))
         return returns
 
-    return np.asarray(jax.jit(run)(key), np.float64)
+    return jax.jit(run)
 
 
 def device_name() -> str:
@@ -521,64 +489,109 @@ def estimate_seconds(args: argparse.Namespace, job: Job) -> float | None:
     return seconds + iterations * sgd_steps * EST_SGD_STEP_S + EST_COMPILE_S
 
 
-def run_job(args: argparse.Namespace, job: Job) -> dict[str, dict[str, Any]]:
-    """Compiles and runs one job on this process's device; returns its parts' results,
-    by cache name."""
-    spec = make_spec(args, job.task)
-    start, started_at = time.perf_counter(), time.time()
-    if job.kind == "random":
-        returns = random_policy_returns(task_config(spec), jax.random.PRNGKey(12345),
-                                        args.random_episodes)
-        parts = {job.cache_name: {"score": float(np.mean(returns)),
-                                  "returns": returns.tolist()}}
-    else:
-        groups, names = [], []
-        if job.kind == "table1":
-            config = task_config(spec)
-            groups.append(Group(config, *lane_inputs(config, args.settings, spec.seeds)))
-            names.append(args.settings)
-        seed_keys = jnp.stack([jax.random.PRNGKey(seed) for seed in spec.seeds])
-        for algorithm in job.algorithms:
-            groups.append(Group(task_config(spec, **ALGORITHMS[algorithm]), seed_keys))
-            names.append([algorithm])
-        results = run_lanes(groups)
-        parts = {part.cache_name: lanes_result(spec, group.config, part_names, result,
-                                               args.last_episodes, args.curve_points)
-                 for part, group, part_names, result
-                 in zip(job.parts, groups, names, results, strict=True)}
-    shared = {"wall_s": time.perf_counter() - start, "started_at": started_at,
-              "ended_at": time.time(), "device": device_name()}
-    if len(job.parts) > 1:
-        shared["program"] = str(job)  # the parts' times are those of the whole program
-    return {part.cache_name: {"spec": job_spec(args, part), **parts[part.cache_name], **shared}
-            for part in job.parts}
+class PreparedJob:
+    """A job whose program builds and compiles in a thread from now on (`BackgroundCompile`),
+    so that it can overlap the job before it; `run()` waits for the compile, runs the
+    program and returns the job's parts' results, by cache name."""
+
+    RANDOM_KEY = 12345
+
+    def __init__(self, args: argparse.Namespace, job: Job):
+        self.args, self.job = args, job
+        self.spec = make_spec(args, job.task)
+        self.started_at = time.time()
+        self.groups: list[Group] = []
+        self.names: list[list[str]] = []
+        if job.kind != "random":
+            if job.kind == "table1":
+                config = task_config(self.spec)
+                self.groups.append(Group(config, *lane_inputs(config, args.settings,
+                                                              self.spec.seeds)))
+                self.names.append(args.settings)
+            seed_keys = jnp.stack([jax.random.PRNGKey(seed) for seed in self.spec.seeds])
+            for algorithm in job.algorithms:
+                self.groups.append(Group(task_config(self.spec, **ALGORITHMS[algorithm]),
+                                         seed_keys))
+                self.names.append([algorithm])
+        self.compiling = runner.BackgroundCompile(self._lower)
+
+    def _lower(self) -> Any:
+        if self.job.kind == "random":
+            self.inputs = (jax.random.PRNGKey(self.RANDOM_KEY),)
+            program = random_policy_program(task_config(self.spec), self.args.random_episodes)
+        else:
+            program, self.inputs = lanes_program(self.groups)
+        return program.lower(*self.inputs)
+
+    def run(self) -> dict[str, dict[str, Any]]:
+        compiled, compile_s = self.compiling.result()
+        start = time.perf_counter()
+        outputs = compiled(*self.inputs)
+        if self.job.kind == "random":
+            returns = np.asarray(outputs, np.float64)
+            run_s = time.perf_counter() - start
+            parts = {self.job.cache_name: {"score": float(np.mean(returns)),
+                                           "returns": returns.tolist(),
+                                           "compile_s": compile_s, "run_s": run_s}}
+        else:
+            results = lanes_metrics(outputs)
+            run_s = time.perf_counter() - start
+            parts = {part.cache_name: lanes_result(
+                         self.spec, group.config, names,
+                         {**result, "compile_s": compile_s, "run_s": run_s},
+                         self.args.last_episodes, self.args.curve_points)
+                     for part, group, names, result
+                     in zip(self.job.parts, self.groups, self.names, results, strict=True)}
+        # The job's own work; started_at is when its compile began, which may overlap the
+        # job before it (elapsed_seconds counts overlaps once).
+        shared = {"wall_s": compile_s + time.perf_counter() - start,
+                  "started_at": self.started_at, "ended_at": time.time(),
+                  "device": device_name()}
+        if len(self.job.parts) > 1:
+            shared["program"] = str(self.job)  # the parts' times are the whole program's
+        return {part.cache_name: {"spec": job_spec(self.args, part), **parts[part.cache_name],
+                                  **shared}
+                for part in self.job.parts}
 
 
 def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
              deadline: float | None) -> list[Job]:
-    """Runs the jobs not cached yet, in order; returns those left out by the time budget."""
-    skipped = []
-    for job in jobs:
-        if is_done(args, cache, job):
-            continue
-        estimate = estimate_seconds(args, job)
-        if deadline is not None and time.time() + (estimate or 0.0) > deadline:
-            print(f"[{job}] skipped: the estimated {_fmt(estimate, 0)} s would pass "
-                  "--time-budget", flush=True)
-            skipped.append(job)
-            continue
-        if not _claim(args, job):
-            continue  # another worker has it
-        note = f" (estimate on an H100: {estimate:.0f} s)" if estimate else ""
-        print(f"[{job}] running{note} ...", flush=True)
-        parts = run_job(args, job)
+    """Runs the jobs not cached yet, in order, each one's compile overlapping the run of the
+    one before; returns those left out by the time budget."""
+    skipped: list[Job] = []
+    queue = [job for job in jobs if not is_done(args, cache, job)]
+
+    def take(ahead_s: float) -> tuple[PreparedJob | None, float]:
+        """The next job that fits the budget after `ahead_s` more seconds, compiling."""
+        while queue:
+            job = queue.pop(0)
+            if is_done(args, cache, job):
+                continue  # another worker finished it
+            estimate = estimate_seconds(args, job) or 0.0
+            if deadline is not None and time.time() + ahead_s + estimate > deadline:
+                print(f"[{job}] skipped: the estimated {estimate:.0f} s would pass "
+                      "--time-budget", flush=True)
+                skipped.append(job)
+                continue
+            if not _claim(args, job):
+                continue  # another worker has it
+            note = f" (estimate on an H100: {estimate:.0f} s)" if estimate else ""
+            print(f"[{job}] compiling{note} ...", flush=True)
+            return PreparedJob(args, job), estimate
+        return None, 0.0
+
+    current, estimate = take(0.0)
+    while current is not None:
+        following, following_estimate = take(estimate)  # compiles while `current` runs
+        parts = current.run()
         for name, part in parts.items():
             cache.save(name, part)
         data = next(iter(parts.values()))
         timing = (f"compile {data['compile_s']:.1f} s, run {data['run_s']:.1f} s, "
                   f"{data['sps'] / 1e3:.0f}k env steps/s" if "sps" in data
                   else f"score {data['score']:.1f}")
-        print(f"[{job}] done in {data['wall_s']:.1f} s: {timing}", flush=True)
+        print(f"[{current.job}] done: {timing}", flush=True)
+        current, estimate = following, following_estimate
     return skipped
 
 

@@ -284,7 +284,7 @@ def test_elapsed_counts_overlapping_jobs_once():
 
 # ---------------------------------------------------------------------------------------
 # Toy-size runs of both experiments (2 of our tasks, 2 settings, 2 seeds, 4096 steps), in a
-# subprocess so that the script sets its XLA flags before JAX starts.
+# subprocess so that `import ppo_jax` sets its XLA flags before JAX starts.
 
 @pytest.fixture(scope="module")
 def toy_out(tmp_path_factory):
@@ -316,6 +316,18 @@ def test_toy_table1_files(toy_out):
     assert "random policy" in markdown and "Agreement with the paper" in markdown
     curves = json.loads((toy_out / "table1_curves.json").read_text())
     assert len(curves["pendulum"]["curves"]["clip_0.2"]) == 2
+
+
+def test_toy_jobs_fuse_the_comparison_and_compile_while_the_previous_job_runs(toy_out):
+    raw = {path.stem: json.loads(path.read_text()) for path in (toy_out / "raw").glob("*")}
+    table1, a2c = raw["table1__pendulum"], raw["compare__pendulum__a2c"]
+    assert table1["program"] == a2c["program"] == "table1:pendulum:vanilla_pg+a2c"
+    assert table1["started_at"] == a2c["started_at"] and table1["run_s"] == a2c["run_s"]
+    # Jobs in plan order: each one's compile began before the one before it ended.
+    order = ["table1__pendulum", "random__pendulum", "table1__point_reach",
+             "random__point_reach"]
+    for before, after in zip(order, order[1:], strict=False):
+        assert raw[after]["started_at"] < raw[before]["ended_at"], (before, after)
 
 
 def test_toy_compare_files(toy_out):

@@ -461,6 +461,8 @@ def make_grouped_train(configs: Any) -> Any:
     latency-bound (few envs a run) each such program pays the whole rollout time again.
     Here every group's runs step their envs in one vmapped rollout per iteration, then each
     group runs its own (vmapped) `learn_fn`. Every run computes exactly what it would alone.
+    Each group's SGD phase runs over all the lanes and every lane keeps its own group's
+    result (see `iteration`): wider minibatch steps, but no more of them one after another.
 
         train = jax.jit(make_grouped_train([ppo_config, pg_config]))
         (ppo_states, ppo_metrics), (pg_states, pg_metrics) = train([keys_a, keys_b])

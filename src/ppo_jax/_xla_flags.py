@@ -1,0 +1,37 @@
+"""XLA settings that must be in place before JAX starts its backend (on `import ppo_jax`)."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+
+CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+_CUDA_PLUGINS = ("jax_cuda12_plugin", "jax_cuda13_plugin", "jax_plugins.xla_cuda12",
+                 "jax_plugins.xla_cuda13")
+
+
+def _installed(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except ModuleNotFoundError:  # a missing parent package
+        return False
+
+
+def avoid_cpu_scheduler_deadlock() -> bool:
+    """Turns off XLA's concurrency-optimised CPU scheduler where no CUDA plugin is installed.
+
+    With it (jax 0.10.2, 2 cores) some of our programs deadlock at 0% CPU: 4 vmapped lanes
+    of point_reach over 4096 steps, and `make_grouped_train` on the 3-env example of
+    docs/research.md; with the plain scheduler both run. It must be set before JAX starts
+    its backend, so a process that already ran JAX keeps the scheduler it started with. An
+    explicit setting of the flag in XLA_FLAGS is left as it is, and so are GPU machines (an
+    XLA flag the CUDA build did not know would abort there).
+
+    Returns:
+      Whether the flag was added to XLA_FLAGS.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if CPU_SCHEDULER_FLAG.split("=")[0] in flags or any(map(_installed, _CUDA_PLUGINS)):
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {CPU_SCHEDULER_FLAG}".strip()
+    return True
