@@ -174,8 +174,11 @@ def test_command_line_flags_turn_both_on_for_brax_ant():
 def test_recomputing_update_step_compiles_once():
     config = _config(gae_segment_length=4, recompute_advantages=True)
     step, state, compiles, metrics = chained_steps(config)
+    # The compile log is the check here, not JAX's C++ dispatch cache (`_cache_size()`):
+    # in the full suite, after tests/test_brax_envs.py, that cache read 0 for this step
+    # while no second compile was logged (seen twice on the 2-core CPU; not investigated).
     assert compiles[0] and compiles[1] == [] and compiles[2] == [], compiles
-    assert step._cache_size() == 1 and int(state.iteration) == 3
+    assert int(state.iteration) == 3
     for m in metrics:
         assert abs(float(m["first_ratio"]) - 1.0) <= 1e-6
         assert np.isfinite(float(m["total_loss"]))
