@@ -1051,7 +1051,7 @@ def plot_figure3(curves: dict[str, dict[str, Any]], random_scores: dict[str, flo
     columns = min(4, len(tasks))
     rows = math.ceil(len(tasks) / columns)
     figure, axes = plt.subplots(rows, columns, figsize=(4 * columns, 3.2 * rows), squeeze=False)
-    for axis, task in zip(axes.flat, tasks, strict=True):  # spare axes stay empty
+    for axis, task in zip(axes.flat, tasks, strict=False):  # spare axes stay empty
         for algorithm, curve in curves[task].items():
             steps = np.asarray(curve["steps"])
             values = np.array([[np.nan if v is None else v for v in seed]

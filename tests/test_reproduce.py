@@ -379,3 +379,12 @@ def test_toy_workers_run_only_the_missing_jobs(toy_out, tmp_path):
     random = json.loads((tmp_path / "raw" / "random__point_reach.json").read_text())
     assert len(random["returns"]) == 4 and table["random_scores"]["point_reach"] == (
         pytest.approx(random["score"]))
+
+
+def test_figure3_leaves_spare_panels_empty(tmp_path):
+    """5 tasks on a 2 x 4 grid: the three spare panels stay blank (no error)."""
+    curves = {f"task{i}": {"ppo_clip": {"steps": [1, 2], "curves": [[1.0, 2.0], [1.5, None]]}}
+              for i in range(5)}
+    path = tmp_path / "figure3.png"
+    repro.plot_figure3(curves, {task: 0.0 for task in curves}, path)
+    assert path.stat().st_size > 0
