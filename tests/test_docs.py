@@ -1,5 +1,5 @@
 """docs/research.md runs as one script, as its "Running this page" says, and on import
-ppo_jax sets the XLA flag without which part of it deadlocks on a small CPU."""
+ppo_jax picks XLA's plain CPU scheduler (faster on a small CPU) unless told otherwise."""
 
 import os
 import pathlib
@@ -15,15 +15,15 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 def test_import_turns_the_cpu_scheduler_off_unless_told_otherwise(monkeypatch):
     monkeypatch.setattr(_xla_flags, "_installed", lambda module: False)
     monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/tmp/x")
-    assert _xla_flags.avoid_cpu_scheduler_deadlock()
+    assert _xla_flags.prefer_plain_cpu_scheduler()
     assert os.environ["XLA_FLAGS"] == f"--xla_dump_to=/tmp/x {_xla_flags.CPU_SCHEDULER_FLAG}"
     explicit = "--xla_cpu_enable_concurrency_optimized_scheduler=true"
     monkeypatch.setenv("XLA_FLAGS", explicit)
-    assert not _xla_flags.avoid_cpu_scheduler_deadlock()
+    assert not _xla_flags.prefer_plain_cpu_scheduler()
     assert os.environ["XLA_FLAGS"] == explicit
     monkeypatch.delenv("XLA_FLAGS")
     monkeypatch.setattr(_xla_flags, "_installed", lambda module: module == "jax_cuda12_plugin")
-    assert not _xla_flags.avoid_cpu_scheduler_deadlock() and "XLA_FLAGS" not in os.environ
+    assert not _xla_flags.prefer_plain_cpu_scheduler() and "XLA_FLAGS" not in os.environ
 
 
 def test_research_page_runs(tmp_path):

@@ -17,15 +17,17 @@ def _installed(module: str) -> bool:
         return False
 
 
-def avoid_cpu_scheduler_deadlock() -> bool:
+def prefer_plain_cpu_scheduler() -> bool:
     """Turns off XLA's concurrency-optimised CPU scheduler where no CUDA plugin is installed.
 
-    With it (jax 0.10.2, 2 cores) some of our programs deadlock at 0% CPU: 4 vmapped lanes
-    of point_reach over 4096 steps, and `make_grouped_train` on the 3-env example of
-    docs/research.md; with the plain scheduler both run. It must be set before JAX starts
-    its backend, so a process that already ran JAX keeps the scheduler it started with. An
-    explicit setting of the flag in XLA_FLAGS is left as it is, and so are GPU machines (an
-    XLA flag the CUDA build did not know would abort there).
+    On this project's 2-core CPU machine (jax 0.10.2) the plain scheduler runs our programs
+    faster: docs/research.md's page in 39 and 37 s against 47 and 43 s, and
+    `reproduce_paper.py --toy` in 34 and 33 s against 38, 37 and 36 s. (The flag was first
+    set against a deadlock; that one was LAPACK's batched QR in the orthogonal init, see
+    `networks.householder_q`, and is gone under either scheduler.) It must be set before
+    JAX starts its backend, so a process that already ran JAX keeps the scheduler it started
+    with. An explicit setting of the flag in XLA_FLAGS is left as it is, and so are GPU
+    machines (an XLA flag the CUDA build did not know would abort there).
 
     Returns:
       Whether the flag was added to XLA_FLAGS.

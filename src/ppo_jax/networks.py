@@ -23,11 +23,56 @@ ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
 }
 
 
+def householder_q(a: jax.Array) -> jax.Array:
+    """The Q of `a = Q R` ([n, m], n >= m) with a non-negative diagonal of R, in plain jnp.
+
+    Householder reflections in a `fori_loop`, one per column. The result is the same
+    matrix as `jnp.linalg.qr(a)[0] * sign(diag(R))` (the QR factor with diag(R) >= 0 is
+    unique for a full-rank `a`), without LAPACK: on the CPU, batched `jnp.linalg.qr` (what
+    `vmap` makes of an orthogonal init over seeds) runs a LAPACK kernel that splits the
+    batch over XLA's intra-op thread pool and blocks a pool thread until the pieces finish.
+    With two such kernels at once on a 2-core machine (the policy's and the value net's
+    layers), both pool threads wait on work queued behind them: the program deadlocks at 0%
+    CPU (seen with gdb in `reproduce_paper.py --toy`, jax 0.10.2).
+    """
+    n, m = a.shape
+    rows = jnp.arange(n)
+
+    def reflect(k: jax.Array, carry: tuple[jax.Array, jax.Array]
+                ) -> tuple[jax.Array, jax.Array]:
+        q, r = carry
+        x = jnp.where(rows >= k, jax.lax.dynamic_index_in_dim(r, k, 1, keepdims=False), 0.0)
+        x_k = x[k]
+        alpha = -jnp.where(x_k >= 0, 1.0, -1.0) * jnp.linalg.norm(x)
+        v = x - alpha * (rows == k)
+        norm = jnp.linalg.norm(v)
+        v = jnp.where(norm > 0, v / jnp.where(norm > 0, norm, 1.0), 0.0)
+        return q - 2.0 * jnp.outer(q @ v, v), r - 2.0 * jnp.outer(v, v @ r)
+
+    q, r = jax.lax.fori_loop(0, m, reflect, (jnp.eye(n, dtype=a.dtype), a))
+    return q[:, :m] * jnp.where(jnp.diagonal(r) < 0, -1.0, 1.0).astype(a.dtype)
+
+
+def orthogonal(scale: float = 1.0) -> Callable[..., jax.Array]:
+    """Orthogonal initialisation (Saxe et al.), the same draw as `nn.initializers.orthogonal`
+    for the same key, computed with `householder_q` instead of LAPACK."""
+
+    def init(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.float32) -> jax.Array:
+        n_cols = shape[-1]
+        n_rows = math.prod(shape) // n_cols
+        transpose = n_rows < n_cols
+        a = jax.random.normal(key, (n_cols, n_rows) if transpose else (n_rows, n_cols), dtype)
+        q = householder_q(a)
+        return scale * jnp.reshape(q.T if transpose else q, shape)
+
+    return init
+
+
 def _kernel_init(name: str, scale: float) -> Callable[..., jax.Array]:
     """orthogonal(scale), or lecun_uniform (which ignores `scale`)."""
     if name == "lecun_uniform":
         return nn.initializers.lecun_uniform()
-    return nn.initializers.orthogonal(scale)
+    return orthogonal(scale)
 
 
 class MLP(nn.Module):

@@ -513,7 +513,9 @@ def make_grouped_train(configs: Any) -> Any:
             for index, learn in enumerate(learners):
                 # Every group's SGD runs on every lane and each lane keeps its own group's
                 # result: slicing the lanes apart inside the loop deadlocked XLA's CPU
-                # runtime (jax 0.10.2, 2 cores: 4 lanes then 2, at 0% CPU; 2 then 4 ran).
+                # runtime (jax 0.10.2, 2 cores: 4 lanes then 2, at 0% CPU; 2 then 4 ran),
+                # seen before LAPACK's batched QR was found to deadlock (networks.py) and
+                # not tried since.
                 # The extra lanes are wide, not longer, work: the SGD steps stay sequential.
                 group_state, metric = learn(*collected)
                 mine = group_of_lane == index
