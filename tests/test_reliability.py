@@ -255,7 +255,11 @@ def test_load_policy_reproduces_the_live_policy(in_process_run):
     assert actions.shape == (32, 1)
     assert np.array_equal(actions, np.asarray(live(obs, None)))
     assert np.all((actions >= low) & (actions <= high))
-    assert np.array_equal(np.asarray(policy(obs[0])), actions[0])  # one unbatched obs
+    # One unbatched obs: the same action up to float rounding (a matrix-vector product sums
+    # in another order than the batch's matrix product: 6e-8 apart in one CI run).
+    single = np.asarray(policy(obs[0]))
+    assert single.shape == (1,)
+    np.testing.assert_allclose(single, actions[0], rtol=1e-5, atol=1e-6)
     sampled = ppo_jax.load_policy(out, deterministic=False)(obs, key)
     assert np.array_equal(np.asarray(sampled), np.asarray(live(obs, key)))
 

@@ -460,9 +460,8 @@ def make_grouped_train(configs: Any) -> Any:
     (objective, epochs, minibatches) need programs of their own, and where the env step is
     latency-bound (few envs a run) each such program pays the whole rollout time again.
     Here every group's runs step their envs in one vmapped rollout per iteration, then each
-    group runs its own (vmapped) `learn_fn`. Every run computes exactly what it would alone.
-    Each group's SGD phase runs over all the lanes and every lane keeps its own group's
-    result (see `iteration`): wider minibatch steps, but no more of them one after another.
+    group runs its own (vmapped) `learn_fn` on its own lanes. Every run computes exactly what
+    it would alone.
 
         train = jax.jit(make_grouped_train([ppo_config, pg_config]))
         (ppo_states, ppo_metrics), (pg_states, pg_metrics) = train([keys_a, keys_b])
@@ -504,34 +503,22 @@ def make_grouped_train(configs: Any) -> Any:
                                  "another layout than group 0's")
         sizes = [int(key.shape[0]) for key in keys]
         bounds = [sum(sizes[:i]) for i in range(count + 1)]
-        group_of_lane = jnp.repeat(jnp.arange(count), jnp.asarray(sizes),
-                                   total_repeat_length=bounds[-1])
+
+        def lanes(tree: Any, index: int) -> Any:
+            return jax.tree.map(lambda x: x[bounds[index]:bounds[index + 1]], tree)
 
         def iteration(state, _):
             collected = collect(state)
-            new_state, metrics = None, []
-            for index, learn in enumerate(learners):
-                # Every group's SGD runs on every lane and each lane keeps its own group's
-                # result: slicing the lanes apart inside the loop deadlocked XLA's CPU
-                # runtime (jax 0.10.2, 2 cores: 4 lanes then 2, at 0% CPU; 2 then 4 ran),
-                # seen before LAPACK's batched QR was found to deadlock (networks.py) and
-                # not tried since.
-                # The extra lanes are wide, not longer, work: the SGD steps stay sequential.
-                group_state, metric = learn(*collected)
-                mine = group_of_lane == index
-                new_state = group_state if new_state is None else jax.tree.map(
-                    lambda new, old, mine=mine: jnp.where(
-                        mine.reshape(mine.shape + (1,) * (new.ndim - 1)), new, old),
-                    group_state, new_state)
-                metrics.append(metric)
-            return new_state, metrics
+            results = [learn(*lanes(collected, index))
+                       for index, learn in enumerate(learners)]
+            new_state = jax.tree.map(lambda *xs: jnp.concatenate(xs),
+                                     *[group_state for group_state, _ in results])
+            return new_state, [metric for _, metric in results]
 
         joined = jax.tree.map(lambda *xs: jnp.concatenate(xs), *states)
         state, metrics = jax.lax.scan(iteration, joined, None,
                                       length=configs[0].num_iterations)
-        return [(jax.tree.map(lambda x, i=index: x[bounds[i]:bounds[i + 1]], state),
-                 jax.tree.map(lambda x, i=index: jnp.swapaxes(x, 0, 1)[bounds[i]:bounds[i + 1]],
-                              metric))
+        return [(lanes(state, index), jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), metric))
                 for index, metric in enumerate(metrics)]
 
     return train
