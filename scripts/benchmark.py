@@ -739,6 +739,11 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
             notes.append(r["note"])
         if r.get("ours_over_brax") is not None and not tiny:
             notes.append(f"ours/Brax {r['ours_over_brax']:.2f} against the target 1.5")
+        if r.get("raw_sps") and r.get("brax_sps") and not tiny:
+            needed = 1.5 * r["brax_sps"] / r["raw_sps"]
+            notes.append(f"1.5x Brax is {needed:.2f} of the raw env rate"
+                         + (", above it: out of reach for any trainer that steps this env"
+                            if needed > 1 else ""))
         if r.get("ours_first_over_brax_first") is not None and not tiny:
             notes.append(f"start->1st iteration ours/Brax {r['ours_first_over_brax_first']:.2f}"
                          " against the target 0.5")
