@@ -238,6 +238,18 @@ def test_benchmark_merge_keeps_unmeasured_rows_and_the_hand_written_sections(tmp
     assert json.loads((tmp_path / "results.json").read_text()) == merged
 
 
+def test_benchmark_notes_what_one_and_a_half_times_brax_asks_of_the_raw_rate(tmp_path):
+    benchmark = _script("benchmark")
+    rows = [{"env": "ant", "backend": backend, "num_envs": 8, "raw_sps": raw,
+             "brax_sps": 80.0, "date": "d", "versions": {}, "device": "cpu"}
+            for backend, raw in (("generalized", 100.0), ("mjx", 200.0))]
+    benchmark.write_results(rows, tmp_path, tiny=False)
+    text = (tmp_path / "RESULTS.md").read_text()
+    assert ("ant/generalized/8: 1.5x Brax is 1.20 of the raw env rate, above it: out of "
+            "reach") in text
+    assert "ant/mjx/8: 1.5x Brax is 0.60 of the raw env rate\n" in text
+
+
 def test_benchmark_evaluator_ignores_what_an_env_computes_after_its_episode_ended():
     # Brax's raw envs do not reset: a fallen Ant keeps being simulated and may blow up to
     # NaN after its episode ended. The first-episode return must not see that.
