@@ -77,7 +77,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import ppo_jax  # on import, picks XLA's CPU scheduler: see _xla_flags)
+import ppo_jax
 from ppo_jax import environments, runner
 
 PAPER_TASKS = ("brax/halfcheetah", "brax/hopper", "brax/inverted_double_pendulum",

@@ -7,10 +7,6 @@ the compiled training functions.
 import contextlib as _contextlib
 import io as _io
 
-from ppo_jax import _xla_flags
-
-_xla_flags.prefer_plain_cpu_scheduler()  # before anything starts JAX's backend
-
 # mujoco.mjx prints "Failed to import warp" to stdout when its optional Warp backend is
 # absent; import it once here with stdout captured so the CLI's output stays clean.
 with _contextlib.redirect_stdout(_io.StringIO()):
