@@ -79,6 +79,7 @@ import numpy as np
 
 import ppo_jax
 from ppo_jax import environments, runner
+from ppo_jax.evaluate import episode_length_of, run_episodes
 
 PAPER_TASKS = ("brax/halfcheetah", "brax/hopper", "brax/inverted_double_pendulum",
                "brax/inverted_pendulum", "brax/reacher", "brax/swimmer", "brax/walker2d")
@@ -307,26 +308,13 @@ def random_policy_program(config: ppo_jax.PPOConfig, num_episodes: int) -> Any:
     the env's action range (each episode its own env slot; the first episode's return)."""
     env = environments.make_env_from_config(config)
     low, high = environments.action_range(env)
-    length = config.episode_length or environments.default_episode_length(env.unwrapped)
+    length = episode_length_of(config, env)
 
-    def run(key):
-        reset_key, act_key = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.split(reset_key, num_episodes))
+    def act(obs: jax.Array, step_key: jax.Array) -> jax.Array:
+        return jax.random.uniform(step_key, (obs.shape[0], env.action_size), minval=low,
+                                  maxval=high)
 
-        def one_step(carry, step_key):
-            state, returns, finished = carry
-            action = jax.random.uniform(step_key, (num_episodes, env.action_size),
-                                        minval=low, maxval=high)
-            state = jax.vmap(env.step)(state, action)
-            ended = (state.done > 0) & ~finished
-            returns = jnp.where(ended, state.info["ended_return"], returns)
-            return (state, returns, finished | ended), None
-
-        carry = (state, jnp.zeros((num_episodes,)), jnp.zeros((num_episodes,), bool))
-        (_, returns, _), _ = jax.lax.scan(one_step, carry, jax.random.split(act_key, length))
-        return returns
-
-    return jax.jit(run)
+    return jax.jit(lambda key: run_episodes(env, act, key, num_episodes, length)["returns"])
 
 
 def device_name() -> str:
