@@ -284,7 +284,7 @@ def test_elapsed_counts_overlapping_jobs_once():
 
 # ---------------------------------------------------------------------------------------
 # Toy-size runs of both experiments (2 of our tasks, 2 settings, 2 seeds, 4096 steps), in a
-# subprocess so that `import ppo_jax` sets its XLA flags before JAX starts.
+# subprocess, as the script runs from the command line (its own process and JAX backend).
 
 @pytest.fixture(scope="module")
 def toy_out(tmp_path_factory):
