@@ -71,6 +71,8 @@ def run_copy(finished_run, tmp_path):
     (["--preset", "nope"], 2, "argument --preset: invalid choice: 'nope'"),
     (["--env", "nope"], 2, "--env: unknown environment 'nope'"),
     (["--env", "brax/ant?speed=2"], 2, "--env: unknown option(s) speed"),
+    (["--env", "brax/ant?backend=foo"], 2, "--env: 'brax/ant?backend=foo' names backend 'foo'"),
+    (["--backend", "foo"], 2, "--backend: got 'foo'; choose one of: generalized, mjx"),
     (["--objective", "ppo2"], 2, "--objective: unknown objective 'ppo2'"),
     (["--num-envs", "3", "--unroll-length", "5", "--num-minibatches", "2"], 2,
      "--num-minibatches: the batch num_envs*unroll_length = 3*5 = 15 does not divide"),

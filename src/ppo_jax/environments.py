@@ -31,6 +31,7 @@ import jax.numpy as jnp
 from brax.envs.base import Env, State, Wrapper
 
 from ppo_jax import envs as own_envs
+from ppo_jax.config import BACKENDS
 
 BRAX_PREFIX = "brax/"
 BRAX_DEFAULT_EPISODE_LENGTH = 1000
@@ -53,6 +54,9 @@ def parse_env_name(name: str, backend: str | None = None) -> tuple[str, str | No
         raise ValueError(f"env: unknown option(s) {', '.join(unknown)} in {name!r}; "
                          "the only option is backend")
     named_backend = options.get("backend", [None])[-1]
+    if named_backend is not None and named_backend not in BACKENDS:
+        raise ValueError(f"env: {name!r} names backend {named_backend!r}; choose one of: "
+                         f"{', '.join(BACKENDS)}")
     if named_backend and backend and named_backend != backend:
         raise ValueError(f"env: {name!r} names backend {named_backend!r} but backend is "
                          f"{backend!r}")
