@@ -2,6 +2,7 @@
 
 import logging
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -400,3 +401,14 @@ def test_obs_stats_update_order(when):
 def test_obs_stats_update_rejects_unknown_values():
     with pytest.raises(ValueError, match="^obs_stats_update: got 'during'; choose one of"):
         _config(obs_stats_update="during")
+
+
+def test_init_takes_an_integer_seed():
+    config = _config()
+    from_int = ppo_jax.init(config, 7)
+    from_key = ppo_jax.init(config, jax.random.key(7))
+    chex.assert_trees_all_equal(jax.random.key_data(from_int.key),
+                                jax.random.key_data(from_key.key))
+    chex.assert_trees_all_equal(from_int.params, from_key.params)
+    assert not np.array_equal(jax.random.key_data(ppo_jax.init(config, 8).key),
+                              jax.random.key_data(from_key.key))

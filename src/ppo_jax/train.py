@@ -92,7 +92,8 @@ def _init_state(config: PPOConfig, key: jax.Array, hyper: Hyperparams | None = N
     )
 
 
-def init(config: PPOConfig, key: jax.Array, hyper: Hyperparams | None = None) -> TrainState:
+def init(config: PPOConfig, key: jax.Array | int, hyper: Hyperparams | None = None
+         ) -> TrainState:
     """A fresh train state: networks, optimizer, statistics and `num_envs` reset envs.
 
     When the config spreads the run over several devices (`config.devices`, default all
@@ -100,9 +101,11 @@ def init(config: PPOConfig, key: jax.Array, hyper: Hyperparams | None = None) ->
 
     Args:
       config: the run's config.
-      key: PRNG key.
+      key: PRNG key, or an integer seed (taken as `jax.random.key(seed)`).
       hyper: traced coefficients; default `config.hyperparams()`.
     """
+    if isinstance(key, int) and not isinstance(key, bool):
+        key = jax.random.key(key)
     return _initializer(config, sharding.resolve_mesh(config))(key, hyper)
 
 
