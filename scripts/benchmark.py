@@ -23,7 +23,10 @@ mean return of each env's first episode, after the same number of env steps.
 Each (row, trainer) pair runs in its own worker process, so "launch to first iteration"
 includes interpreter start, imports and compilation, and one failing or slow measurement
 cannot take the others down. Every worker has a time budget; the whole run has a deadline.
-Results go to `--out` (benchmarks/ by default) and to $OUT when that is set.
+Results go to `--out` (benchmarks/ by default) and to $OUT when that is set. Rows this run
+does not measure (other `--rows`, or a row whose workers measured nothing) keep their earlier
+results there, each with its own date and card; `--no-merge` writes this run's rows alone.
+The GPU table refuses to run where JAX has no GPU (`--tiny` is the CPU version).
 """
 
 from __future__ import annotations
@@ -573,13 +576,40 @@ def _ratio(a: Any, b: Any) -> float | None:
     return a / b if isinstance(a, (int, float)) and isinstance(b, (int, float)) and b else None
 
 
-def run_parent(args: argparse.Namespace) -> int:
+def selected_rows(args: argparse.Namespace) -> list[Row]:
+    """The rows this run measures: the mode's table, or the `--rows` named in it.
+
+    Raises:
+      ValueError: naming the unknown `--rows` entries and the ones this mode has.
+    """
     rows = TINY_ROWS if args.tiny else GPU_ROWS
     if args.tiny and args.mjx:
         rows = rows + TINY_MJX_ROWS
-    if args.rows:
-        wanted = set(args.rows.split(","))
-        rows = [r for r in rows if f"{r.env}/{r.backend}" in wanted]
+    if not args.rows:
+        return rows
+    known = {f"{r.env}/{r.backend}": r for r in rows}
+    wanted = [name for name in args.rows.split(",") if name]
+    unknown = [name for name in wanted if name not in known]
+    if unknown or not wanted:
+        raise ValueError(f"--rows: unknown row(s) {', '.join(unknown) or repr(args.rows)}; "
+                         f"this mode has: {', '.join(known)}")
+    return [r for r in rows if f"{r.env}/{r.backend}" in wanted]
+
+
+def default_backend() -> str:
+    """JAX's default backend, asked in a child process: the parent must not initialise the
+    GPU, or JAX would reserve most of its memory before the workers start."""
+    try:
+        done = subprocess.run([sys.executable, "-c", "import jax; print(jax.default_backend())"],
+                              capture_output=True, text=True, timeout=300)
+    except subprocess.TimeoutExpired:
+        return "unknown"
+    lines = done.stdout.split()
+    return lines[-1] if done.returncode == 0 and lines else "unknown"
+
+
+def run_parent(args: argparse.Namespace) -> int:
+    rows = selected_rows(args)
     if args.quick:
         rows = [dataclasses.replace(r, evaluate=False, target_s=min(r.target_s, 2.0))
                 for r in rows]
@@ -656,6 +686,11 @@ def run_parent(args: argparse.Namespace) -> int:
     for d in out_dirs:
         write_results(merge_rows(results, earlier), d, tiny=args.tiny)
     print(summary_table(results), flush=True)
+    for row in results:
+        if not measured_anything(row) and args.merge:
+            print(f"benchmark: {row['env']}/{row['backend']} measured nothing "
+                  f"({'; '.join(row['errors'])}); an earlier row of it, if any, is kept",
+                  flush=True)
     return 0
 
 
@@ -758,11 +793,23 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
     path.write_text("\n".join(lines) + "\n" + ("\n" + kept if kept else ""))
 
 
+def _row_key(row: dict[str, Any]) -> tuple[str, str, int]:
+    return row["env"], row["backend"], row["num_envs"]
+
+
+def measured_anything(row: dict[str, Any]) -> bool:
+    return any(isinstance(row.get(k), (int, float)) for k in ("raw_sps", "ours_sps", "brax_sps"))
+
+
 def merge_rows(new: list[dict[str, Any]], old: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """`new` with the rows of `old` that it does not re-measure (same env, backend and
-    num_envs) appended, in `old`'s order; each keeps its own date and card."""
-    measured = {(r["env"], r["backend"], r["num_envs"]) for r in new}
-    return new + [r for r in old if (r["env"], r["backend"], r["num_envs"]) not in measured]
+    num_envs) appended, in `old`'s order; each keeps its own date and card. A new row that
+    measured nothing (its workers failed or ran out of time) leaves the old row in place."""
+    earlier = {_row_key(r): r for r in old}
+    merged = [r if measured_anything(r) or _row_key(r) not in earlier else earlier[_row_key(r)]
+              for r in new]
+    seen = {_row_key(r) for r in new}
+    return merged + [r for r in old if _row_key(r) not in seen]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -776,9 +823,12 @@ def main(argv: list[str] | None = None) -> int:
                         "comma-separated, e.g. ant/mjx,ant/generalized")
     parser.add_argument("--quick", action="store_true", help="no evals, short timings")
     parser.add_argument("--no-brax", action="store_true", help="skip Brax's trainer")
-    parser.add_argument("--merge", action="store_true",
-                        help="keep the rows of OUT's results.json that this run does not "
-                             "re-measure (same env, backend, num_envs)")
+    parser.add_argument("--merge", action="store_true", default=True,
+                        help="(the default) keep the rows of OUT's results.json that this run "
+                             "does not re-measure (same env, backend, num_envs) or for which "
+                             "it measured nothing")
+    parser.add_argument("--no-merge", dest="merge", action="store_false",
+                        help="write OUT's files from this run's rows alone")
     parser.add_argument("--budget-s", type=float, default=None,
                         help="deadline for the whole run (default 540 s; --tiny 1500 s)")
     parser.add_argument("--out", default=str(ROOT / "benchmarks"))
@@ -794,6 +844,13 @@ def main(argv: list[str] | None = None) -> int:
         return run_worker(args)
     if args.budget_s is None:
         args.budget_s = 1500.0 if args.tiny else 540.0
+    try:
+        selected_rows(args)
+    except ValueError as error:
+        parser.error(str(error))
+    if not args.tiny and (backend := default_backend()) not in ("gpu", "cuda", "rocm"):
+        parser.error(f"--gpu: the GPU table needs a GPU, and JAX's default backend here is "
+                     f"{backend}; --tiny runs the same code at toy sizes on the CPU")
     return run_parent(args)
 
 

@@ -238,6 +238,46 @@ def test_benchmark_merge_keeps_unmeasured_rows_and_the_hand_written_sections(tmp
     assert json.loads((tmp_path / "results.json").read_text()) == merged
 
 
+def test_benchmark_merge_keeps_the_old_row_where_the_new_one_measured_nothing():
+    benchmark = _script("benchmark")
+    old = [{"env": "ant", "backend": "mjx", "num_envs": 8, "ours_sps": 1.0, "date": "old"}]
+    failed = {"env": "ant", "backend": "mjx", "num_envs": 8, "date": "new",
+              "errors": ["skipped: out of time budget"]}
+    assert benchmark.merge_rows([failed], old) == old
+    assert benchmark.merge_rows([failed], []) == [failed]  # no earlier row: the failure shows
+    raw_only = {**failed, "raw_sps": 5.0}
+    assert benchmark.merge_rows([raw_only], old) == [raw_only]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--tiny", "--rows", "inverted_pendulum/generalized,foo/bar"],
+     "--rows: unknown row(s) foo/bar; this mode has: inverted_pendulum/generalized"),
+    (["--rows", "ant/spring"],
+     "--rows: unknown row(s) ant/spring; this mode has: ant/mjx, ant/generalized"),
+])
+def test_benchmark_rejects_unknown_rows_and_writes_nothing(tmp_path, capsys, argv, message):
+    benchmark = _script("benchmark")
+    with pytest.raises(SystemExit) as exit_info:
+        benchmark.main([*argv, "--out", str(tmp_path / "out")])
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_benchmark_gpu_table_refuses_a_machine_without_gpu(tmp_path, capsys):
+    import jax
+
+    if jax.default_backend() != "cpu":
+        pytest.skip("this checks the refusal on a CPU-only machine")
+    benchmark = _script("benchmark")
+    with pytest.raises(SystemExit) as exit_info:
+        benchmark.main(["--gpu", "--rows", "ant/mjx", "--out", str(tmp_path / "out")])
+    assert exit_info.value.code == 2
+    assert "--gpu: the GPU table needs a GPU, and JAX's default backend here is cpu" in (
+        capsys.readouterr().err)
+    assert not (tmp_path / "out").exists()
+
+
 def test_benchmark_notes_what_one_and_a_half_times_brax_asks_of_the_raw_rate(tmp_path):
     benchmark = _script("benchmark")
     rows = [{"env": "ant", "backend": backend, "num_envs": 8, "raw_sps": raw,
