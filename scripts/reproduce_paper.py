@@ -712,7 +712,7 @@ def elapsed_seconds(jobs: list[dict[str, Any]]) -> float | None:
 def collect_table1(args: argparse.Namespace, cache: Cache) -> dict[str, dict[str, Any]]:
     """Task -> its cached Table 1 results plus the random score (finished tasks only)."""
     tasks = {}
-    for task in args.tasks:
+    for task in args.report_tasks:
         data = cache.load(Job("table1", task).cache_name, job_spec(args, Job("table1", task)))
         random = cache.load(Job("random", task).cache_name, job_spec(args, Job("random", task)))
         if data is not None and random is not None:
@@ -724,7 +724,7 @@ def collect_table1(args: argparse.Namespace, cache: Cache) -> dict[str, dict[str
 def collect_compare(args: argparse.Namespace, cache: Cache) -> dict[str, dict[str, Any]]:
     """Task -> {"algorithms": algorithm -> cached results, "random": score}."""
     tasks = {}
-    for task in args.tasks:
+    for task in args.report_tasks:
         random = cache.load(Job("random", task).cache_name, job_spec(args, Job("random", task)))
         algorithms = {}
         for algorithm in args.algorithms:
@@ -860,7 +860,7 @@ def write_table1(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
         "config": task_config(make_spec(args, next(iter(tasks)))).to_dict(),  # env varies
         "diagnostics": {t: d["diagnostics"] for t, d in tasks.items()},
         "verdict": verdict,
-        "missing_tasks": [t for t in args.tasks if t not in tasks],
+        "missing_tasks": [t for t in args.report_tasks if t not in tasks],
         "degenerate_tasks": degenerate,
         "process_wall_s": time.perf_counter() - process_start,
         "toy": args.toy,
@@ -988,7 +988,7 @@ def write_compare(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
         "elapsed_s": elapsed_seconds([a for d in tasks.values()
                                       for a in d["algorithms"].values() if "source" not in a]),
         "device": ", ".join(devices),
-        "missing": [t for t in args.tasks if t not in tasks],
+        "missing": [t for t in args.report_tasks if t not in tasks],
         "process_wall_s": time.perf_counter() - process_start,
         "toy": args.toy,
         "caveat": CAVEAT,
@@ -1149,6 +1149,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for name, value in defaults.items():
         if getattr(args, name) is None:
             setattr(args, name, value)
+    for task in args.tasks:
+        try:
+            environments.check_env_name(task)
+        except ValueError as error:
+            parser.error(f"--tasks: {str(error).removeprefix('env: ')}")
+    # The tables cover every finished task of the same shapes, not only this call's --tasks:
+    # a call for some tasks adds them to the report instead of shrinking it.
+    args.report_tasks = args.tasks + [t for t in defaults["tasks"] if t not in args.tasks]
     unknown = [s for s in args.settings if s not in TABLE1_SETTINGS]
     if unknown:
         parser.error(f"--settings: unknown {', '.join(unknown)}; choose from "

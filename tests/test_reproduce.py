@@ -6,6 +6,7 @@ import json
 import math
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 
@@ -379,6 +380,25 @@ def test_toy_workers_run_only_the_missing_jobs(toy_out, tmp_path):
     random = json.loads((tmp_path / "raw" / "random__point_reach.json").read_text())
     assert len(random["returns"]) == 4 and table["random_scores"]["point_reach"] == (
         pytest.approx(random["score"]))
+
+
+def test_toy_report_for_some_tasks_keeps_the_others(toy_out, tmp_path, capsys):
+    out = tmp_path / "out"
+    shutil.copytree(toy_out, out)
+    assert repro.main(["--toy", "--report-only", "--tasks", "pendulum", "--out", str(out)]) == 0
+    table = json.loads((out / "table1.json").read_text())
+    assert set(table["per_task"]) == {"pendulum", "point_reach"}
+    assert set(json.loads((out / "compare.json").read_text())["per_task"]) == {
+        "pendulum", "point_reach"}
+
+
+@pytest.mark.parametrize("task", ["nope", "brax/nope"])
+def test_unknown_task_exits_2_naming_it(task, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        repro.main(["--tasks", f"brax/hopper,{task}", "--out", str(tmp_path / "out")])
+    assert exit_info.value.code == 2
+    assert f"--tasks: unknown environment '{task}'; choose one of: " in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
 
 
 def test_figure3_leaves_spare_panels_empty(tmp_path):

@@ -63,8 +63,8 @@ def parse_env_name(name: str, backend: str | None = None) -> tuple[str, str | No
     return base, named_backend or backend
 
 
-def make_base_env(name: str, backend: str | None = None) -> Env:
-    """The raw env by name, without our wrappers.
+def check_env_name(name: str, backend: str | None = None) -> tuple[str, str | None]:
+    """`parse_env_name`, and a check that the env exists, without building it.
 
     Raises:
       ValueError: naming the env and the choices when the name is unknown.
@@ -72,17 +72,11 @@ def make_base_env(name: str, backend: str | None = None) -> Env:
     base, backend = parse_env_name(name, backend)
     if base.startswith(BRAX_PREFIX):
         brax_name = base[len(BRAX_PREFIX):]
-        if brax_name in BRAX_REPLACED_BY_OURS:
-            return own_envs.make(BRAX_REPLACED_BY_OURS[brax_name],
-                                 **({"backend": backend} if backend else {}))
-        names = brax_env_names()
-        if brax_name not in names:
+        if brax_name not in BRAX_REPLACED_BY_OURS and brax_name not in brax_env_names():
             raise ValueError(f"env: unknown environment {name!r}; choose one of: "
                              f"{', '.join(sorted(own_envs.ENVS))}, "
-                             f"{', '.join(BRAX_PREFIX + n for n in names)}")
-        from brax import envs as brax_envs
-
-        return brax_envs.get_environment(brax_name, **({"backend": backend} if backend else {}))
+                             f"{', '.join(BRAX_PREFIX + n for n in brax_env_names())}")
+        return base, backend
     if base not in own_envs.ENVS:
         raise ValueError(f"env: unknown environment {name!r}; choose one of: "
                          f"{', '.join(sorted(own_envs.ENVS))}, or brax/<name> for Brax's "
@@ -90,7 +84,25 @@ def make_base_env(name: str, backend: str | None = None) -> Env:
     if backend and base in own_envs.PURE_JAX_ENVS:
         raise ValueError(f"backend: {base!r} is a pure-JAX env and has no physics backend; "
                          f"leave backend unset (got {backend!r})")
-    return own_envs.make(base, **({"backend": backend} if backend else {}))
+    return base, backend
+
+
+def make_base_env(name: str, backend: str | None = None) -> Env:
+    """The raw env by name, without our wrappers.
+
+    Raises:
+      ValueError: naming the env and the choices when the name is unknown.
+    """
+    base, backend = check_env_name(name, backend)
+    options = {"backend": backend} if backend else {}
+    if base.startswith(BRAX_PREFIX):
+        brax_name = base[len(BRAX_PREFIX):]
+        if brax_name in BRAX_REPLACED_BY_OURS:
+            return own_envs.make(BRAX_REPLACED_BY_OURS[brax_name], **options)
+        from brax import envs as brax_envs
+
+        return brax_envs.get_environment(brax_name, **options)
+    return own_envs.make(base, **options)
 
 
 def default_episode_length(env: Env) -> int:
