@@ -103,6 +103,15 @@ def test_plot_missing_run_exits_2(tmp_path, capsys):
     assert "no metrics.jsonl" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("name", ["evaluate", "render", "transfer"])
+def test_tools_on_a_folder_that_is_not_a_run_exit_2_naming_it(name, tmp_path, capsys):
+    folder = tmp_path / "nothing"
+    assert _script(name).main([str(folder), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert f"{name}: '{folder}' is not a run folder (no config.json)" in err, err
+    assert not (tmp_path / "x").exists()
+
+
 def test_evaluate_writes_json_with_finite_statistics(run_dir, tmp_path, capsys):
     out = str(tmp_path / "eval.json")
     assert _script("evaluate").main([run_dir, "--episodes", "3", "--out", out]) == 0

@@ -215,7 +215,7 @@ def _config_and_folder(args: dict[str, Any], options: dict[str, Any], preset: st
                               "in its folder)")
     if "out" in options and os.path.abspath(options["out"]) != os.path.abspath(out):
         raise runner.RunError(f"out: not allowed with --resume (the run folder is {out!r})")
-    saved = runner.load_config(out)
+    saved = runner.load_config(out, "resume")
     return (saved.replace(**args) if args else None), out
 
 

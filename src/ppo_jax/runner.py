@@ -97,16 +97,18 @@ class RunResult:
     last_row: dict[str, Any] | None = None
 
 
-def load_config(out_dir: str | os.PathLike) -> PPOConfig:
-    """The config of the run in `out_dir`; RunError when the folder is not a run."""
+def load_config(out_dir: str | os.PathLike, field: str | None = None) -> PPOConfig:
+    """The config of the run in `out_dir`; RunError when the folder is not a run, its
+    message led by `field` (the argument that named the folder) when given."""
+    lead = f"{field}: " if field else ""
     path = os.path.join(os.fspath(out_dir), CONFIG_FILE)
     if not os.path.isfile(path):
-        raise RunError(f"resume: {os.fspath(out_dir)!r} is not a run folder (no {CONFIG_FILE})")
+        raise RunError(f"{lead}{os.fspath(out_dir)!r} is not a run folder (no {CONFIG_FILE})")
     try:
         with open(path, encoding="utf-8") as f:
             return PPOConfig.from_dict(json.load(f))
     except (json.JSONDecodeError, TypeError, ValueError) as error:
-        raise RunError(f"resume: {path} is not a valid config: {error}") from None
+        raise RunError(f"{lead}{path} is not a valid config: {error}") from None
 
 
 def config_differences(saved: PPOConfig, given: PPOConfig) -> list[str]:
@@ -620,7 +622,7 @@ def _first_line(error: BaseException) -> str:
 
 def _resolve_config(config: PPOConfig | None, out_dir: str, resume: bool) -> PPOConfig:
     if resume:
-        saved = load_config(out_dir)
+        saved = load_config(out_dir, "resume")
         if config is None:
             return saved
         diffs = config_differences(saved, config)
