@@ -75,6 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error("--episodes: must be a positive integer")
+    if args.episode_length is not None and args.episode_length < 1:
+        parser.error(f"--episode-length: must be a positive integer, got {args.episode_length}")
     try:
         report = evaluate_run(args.run, args.episodes, args.seed, args.episode_length,
                               args.step)

@@ -16,6 +16,7 @@ and value loss, KL (approx_kl and kl_final) and clip fraction.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from ppo_jax import plotting
@@ -40,6 +41,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dpi", type=int, default=100)
     parser.add_argument("--title", default=None)
     args = parser.parse_args(argv)
+    for flag in ("smooth", "width", "height", "dpi"):
+        if getattr(args, flag) < 1:
+            parser.error(f"--{flag}: must be a positive integer, got {getattr(args, flag)}")
+    suffix = os.path.splitext(args.out)[1].lstrip(".").lower()
+    try:
+        formats = plotting.image_formats()
+    except ImportError:
+        print("plot: matplotlib is not installed (pip install 'ppo-jax[plot]')", file=sys.stderr)
+        return 2
+    if suffix not in formats:
+        parser.error(f"--out: {args.out!r} has no image extension matplotlib writes; choose "
+                     f"one of: {', '.join(sorted(formats))}")
     try:
         runs = plotting.load_runs(args.runs)
     except FileNotFoundError as error:

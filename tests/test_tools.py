@@ -97,6 +97,30 @@ def test_plot_writes_png_of_requested_size(run_dir, tmp_path):
     assert sorted(by_seed) == ["0", "1"]
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["--out", "x.txt"], "--out: 'x.txt' has no image extension matplotlib writes; choose "
+                         "one of: "),
+    (["--out", "x"], "--out: 'x' has no image extension"),
+    (["--out", "x.png", "--smooth", "0"], "--smooth: must be a positive integer, got 0"),
+    (["--out", "x.png", "--width", "-5"], "--width: must be a positive integer, got -5"),
+])
+def test_plot_bad_flags_exit_2_naming_them(run_dir, tmp_path, capsys, monkeypatch, argv,
+                                           message):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_info:
+        _script("plot").main([run_dir, *argv])
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_evaluate_rejects_a_zero_episode_length(run_dir, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        _script("evaluate").main([run_dir, "--episode-length", "0"])
+    assert exit_info.value.code == 2
+    assert "--episode-length: must be a positive integer, got 0" in capsys.readouterr().err
+
+
 def test_plot_missing_run_exits_2(tmp_path, capsys):
     assert _script("plot").main([str(tmp_path / "nothing"), "--out",
                                  str(tmp_path / "x.png")]) == 2

@@ -214,6 +214,13 @@ def smooth(y: np.ndarray, window: int) -> np.ndarray:
             ) / counts
 
 
+def image_formats() -> set[str]:
+    """The file extensions matplotlib's Agg canvas writes (png, pdf, svg, ...)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    return set(FigureCanvasAgg.get_supported_filetypes())
+
+
 def plot_runs(groups: dict[str, list[Run]], out: str | os.PathLike, *,
               spread: str = "minmax", smoothing: int = 1, width: int = 1600,
               height: int = 800, dpi: int = 100, title: str | None = None) -> list[str]:
