@@ -1154,6 +1154,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             environments.check_env_name(task)
         except ValueError as error:
             parser.error(f"--tasks: {str(error).removeprefix('env: ')}")
+    for flag, mapping in (("--backend-for", args.backend_for),
+                          ("--episode-length-for", args.episode_length_for)):
+        for task, value in mapping.items():
+            try:
+                environments.check_env_name(task)
+            except ValueError as error:
+                parser.error(f"{flag}: {str(error).removeprefix('env: ')}")
+            if flag == "--backend-for" and value not in ppo_jax.config.BACKENDS:
+                parser.error(f"--backend-for: {task}={value}: choose a backend from "
+                             + ", ".join(ppo_jax.config.BACKENDS))
+            if flag == "--episode-length-for" and value < 1:
+                parser.error(f"--episode-length-for: {task}={value}: must be positive")
     # The tables cover every finished task of the same shapes, not only this call's --tasks:
     # a call for some tasks adds them to the report instead of shrinking it.
     args.report_tasks = args.tasks + [t for t in defaults["tasks"] if t not in args.tasks]

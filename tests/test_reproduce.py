@@ -401,6 +401,20 @@ def test_unknown_task_exits_2_naming_it(task, tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["--backend-for", "brax/hopper=foo"],
+     "--backend-for: brax/hopper=foo: choose a backend from generalized, mjx"),
+    (["--backend-for", "brax/nope=mjx"], "--backend-for: unknown environment 'brax/nope'"),
+    (["--episode-length-for", "brax/hopper=0"],
+     "--episode-length-for: brax/hopper=0: must be positive"),
+])
+def test_bad_per_task_options_exit_2_naming_them(argv, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        repro.main([*argv, "--dry-run", "--out", str(tmp_path / "out")])
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+
+
 def test_figure3_leaves_spare_panels_empty(tmp_path):
     """5 tasks on a 2 x 4 grid: the three spare panels stay blank (no error)."""
     curves = {f"task{i}": {"ppo_clip": {"steps": [1, 2], "curves": [[1.0, 2.0], [1.5, None]]}}
