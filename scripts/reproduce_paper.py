@@ -1149,18 +1149,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for name, value in defaults.items():
         if getattr(args, name) is None:
             setattr(args, name, value)
-    for task in args.tasks:
+    def check_task(flag: str, task: str) -> None:
         try:
             environments.check_env_name(task)
         except ValueError as error:
-            parser.error(f"--tasks: {str(error).removeprefix('env: ')}")
+            parser.error(f"{flag}: {str(error).removeprefix('env: ')}")
+
+    for task in args.tasks:
+        check_task("--tasks", task)
     for flag, mapping in (("--backend-for", args.backend_for),
                           ("--episode-length-for", args.episode_length_for)):
         for task, value in mapping.items():
-            try:
-                environments.check_env_name(task)
-            except ValueError as error:
-                parser.error(f"{flag}: {str(error).removeprefix('env: ')}")
+            check_task(flag, task)
             if flag == "--backend-for" and value not in ppo_jax.config.BACKENDS:
                 parser.error(f"--backend-for: {task}={value}: choose a backend from "
                              + ", ".join(ppo_jax.config.BACKENDS))
