@@ -1149,6 +1149,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for name, value in defaults.items():
         if getattr(args, name) is None:
             setattr(args, name, value)
+
     def check_task(flag: str, task: str) -> None:
         try:
             environments.check_env_name(task)
@@ -1157,15 +1158,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
     for task in args.tasks:
         check_task("--tasks", task)
-    for flag, mapping in (("--backend-for", args.backend_for),
-                          ("--episode-length-for", args.episode_length_for)):
-        for task, value in mapping.items():
-            check_task(flag, task)
-            if flag == "--backend-for" and value not in ppo_jax.config.BACKENDS:
-                parser.error(f"--backend-for: {task}={value}: choose a backend from "
-                             + ", ".join(ppo_jax.config.BACKENDS))
-            if flag == "--episode-length-for" and value < 1:
-                parser.error(f"--episode-length-for: {task}={value}: must be positive")
+    for task, backend in args.backend_for.items():
+        check_task("--backend-for", task)
+        if backend not in ppo_jax.config.BACKENDS:
+            parser.error(f"--backend-for: {task}={backend}: choose a backend from "
+                         + ", ".join(ppo_jax.config.BACKENDS))
+    for task, length in args.episode_length_for.items():
+        check_task("--episode-length-for", task)
+        if length < 1:
+            parser.error(f"--episode-length-for: {task}={length}: must be positive")
     # The tables cover every finished task of the same shapes, not only this call's --tasks:
     # a call for some tasks adds them to the report instead of shrinking it.
     args.report_tasks = args.tasks + [t for t in defaults["tasks"] if t not in args.tasks]
