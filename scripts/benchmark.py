@@ -608,8 +608,7 @@ def default_backend() -> str:
     return lines[-1] if done.returncode == 0 and lines else "unknown"
 
 
-def run_parent(args: argparse.Namespace) -> int:
-    rows = selected_rows(args)
+def run_parent(args: argparse.Namespace, rows: list[Row]) -> int:
     if args.quick:
         rows = [dataclasses.replace(r, evaluate=False, target_s=min(r.target_s, 2.0))
                 for r in rows]
@@ -845,13 +844,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.budget_s is None:
         args.budget_s = 1500.0 if args.tiny else 540.0
     try:
-        selected_rows(args)
+        rows = selected_rows(args)
     except ValueError as error:
         parser.error(str(error))
     if not args.tiny and (backend := default_backend()) not in ("gpu", "cuda", "rocm"):
         parser.error(f"--gpu: the GPU table needs a GPU, and JAX's default backend here is "
                      f"{backend}; --tiny runs the same code at toy sizes on the CPU")
-    return run_parent(args)
+    return run_parent(args, rows)
 
 
 if __name__ == "__main__":
