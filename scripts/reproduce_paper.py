@@ -781,7 +781,43 @@ def _ranks(values: list[float]) -> np.ndarray:
     return ranks
 
 
-def table1_verdict(scores: dict[str, float], num_tasks: int, degenerate: list[str]
+def _best_text(means: dict[str, float], tie: float = 0.005) -> str:
+    """The best setting, or the settings tied with it."""
+    top = max(means.values())
+    tied = [n for n, v in means.items() if v >= top - tie]
+    if len(tied) == 1:
+        return tied[0]
+    return " = ".join(tied) if len(tied) <= 3 else f"{len(tied)} settings tied at {top:.2f}"
+
+
+def _table1_why(normalized: dict[str, dict[str, list[float]]],
+                saturated_at: float = 0.9) -> list[str]:
+    """Which tasks set the order of the settings, and where no clipping ends; read from
+    the per-task normalised scores (task -> setting -> seeds)."""
+    means = {t: {n: float(np.mean(v)) for n, v in by.items()} for t, by in normalized.items()}
+    lines = []
+    saturated = [t for t, m in means.items()
+                 if min(v for n, v in m.items() if n != "no_clip") >= saturated_at]
+    deciding = [t for t in means if t not in saturated]
+    if saturated:
+        lines.append(f"Saturated: on {', '.join(_short(t) for t in saturated)} every setting "
+                     f"but no_clip scores at least {saturated_at} of the best, so the order "
+                     "comes from " + (", ".join(
+                         f"{_short(t)} (best {_best_text(means[t])})"
+                         for t in deciding) or "no task") + ".")
+    if all("no_clip" in m for m in means.values()) and means:
+        near = [t for t, m in means.items() if abs(m["no_clip"]) <= 0.1]
+        below = [t for t, m in means.items() if m["no_clip"] < -0.1]
+        lines.append(f"no_clip ends within 0.1 of the random policy on {len(near)} of "
+                     f"{len(means)} tasks and below it on {len(below)}"
+                     + (f" ({', '.join(_short(t) for t in below)})" if below else "")
+                     + "; the paper's negative average means its unclipped runs ended worse "
+                     "than random on some tasks.")
+    return lines
+
+
+def table1_verdict(scores: dict[str, float], num_tasks: int, degenerate: list[str],
+                   normalized: dict[str, dict[str, list[float]]] | None = None
                    ) -> dict[str, Any]:
     """The paper's claims on Table 1, checked on our scores; plain sentences from numbers."""
     names = list(scores)
@@ -811,6 +847,7 @@ def table1_verdict(scores: dict[str, float], num_tasks: int, degenerate: list[st
         claims["spearman_vs_paper"] = rho
         lines.append(f"Rank correlation (Spearman) of our {len(shared)} settings with the "
                      f"paper's: {rho:.2f}.")
+    lines += _table1_why(normalized or {})
     if num_tasks < len(PAPER_TASKS):
         lines.append(f"Partial: {num_tasks} of the paper's {len(PAPER_TASKS)} tasks.")
     if degenerate:
@@ -835,9 +872,11 @@ def write_table1(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
                      "run_s": d["run_s"], "random_wall_s": d["random_wall_s"],
                      "sps": d["sps"], "env_steps_per_run": d["env_steps_per_run"],
                      "runs": len(d["spec"]["settings"]) * len(d["spec"]["seeds"]),
+                     # a program that also ran other jobs' lanes: its times are the whole's
+                     "program": d.get("program"),
                      "device": d["device"]} for t, d in tasks.items()}
     degenerate = degenerate_tasks(per_task, random_scores)
-    verdict = table1_verdict(scores, len(tasks), degenerate)
+    verdict = table1_verdict(scores, len(tasks), degenerate, normalized)
     any_task = next(iter(tasks.values()))
     result = {
         "scores": scores,
@@ -925,12 +964,16 @@ def _table1_markdown(result: dict[str, Any]) -> str:
         f"{result['random_scores'][t]:.1f}" for t in tasks) + " |")
     lines += ["", "## Per task", "",
               "| task | backend | episode length | runs | compile s | run s | env steps/s "
-              "(all lanes) | device |", "|---|---|---|---|---|---|---|---|"]
+              "(all lanes) | device | program |", "|---|---|---|---|---|---|---|---|---|"]
     for task, info in result["tasks"].items():
         lines.append(f"| {_short(task)} | {info['backend'] or 'own'} | "
                      f"{info['episode_length'] or 'own'} | {info['runs']} | "
                      f"{info['compile_s']:.1f} | {info['run_s']:.1f} | {info['sps']:,.0f} | "
-                     f"{info['device']} |")
+                     f"{info['device']} | {info.get('program') or 'own'} |")
+    if any(info.get("program") for info in result["tasks"].values()):
+        lines += ["", "A program named in the last column also ran other jobs' lanes (the "
+                  "comparison's algorithms) beside the Table 1 runs; its compile and run times "
+                  "and the wall time above include them."]
     if result["missing_tasks"]:
         lines += ["", f"Missing tasks: {', '.join(result['missing_tasks'])}."]
     lines += ["", "Scores: " + result["definitions"]["score"] + ". Random: "

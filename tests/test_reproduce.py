@@ -194,6 +194,22 @@ def test_normalized_scores_on_a_hand_made_table():
     assert repro.degenerate_tasks(per_task, {"a": 200.0, "b": -5.0}) == ["a"]
 
 
+def test_table1_why_names_saturated_and_deciding_tasks():
+    normalized = {
+        "brax/a": {"no_clip": [0.0, 0.02], "clip_0.1": [1.0, 1.0], "clip_0.2": [0.9, 1.0]},
+        "brax/b": {"no_clip": [-0.5, -0.3], "clip_0.1": [0.4, 0.6], "clip_0.2": [1.0, 1.0]},
+        "brax/c": {"no_clip": [0.0, 0.0], "clip_0.1": [1.0, 1.0], "clip_0.2": [1.0, 1.0]},
+    }
+    saturated, no_clip = repro._table1_why(normalized)
+    # a and c: every setting but no_clip at least 0.9; b sets the order.
+    assert saturated.startswith("Saturated: on a, c every setting")
+    assert "comes from b (best clip_0.2)." in saturated
+    assert no_clip.startswith("no_clip ends within 0.1 of the random policy on 2 of 3 tasks "
+                              "and below it on 1 (b)")
+    assert repro._best_text({"x": 1.0, "y": 0.998, "z": 0.5}) == "x = y"
+    assert repro._best_text({n: 1.0 for n in "abcd"}) == "4 settings tied at 1.00"
+
+
 def test_binned_curve():
     steps, returns = repro.binned_curve(np.array([1.0, 3.0, 0.0, 8.0]),
                                         np.array([1.0, 1.0, 0.0, 2.0]), 10, 2)
