@@ -981,6 +981,37 @@ def _table1_markdown(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _program_seconds(tasks: dict[str, dict[str, Any]]) -> float:
+    """Seconds of the comparison's own programs, each counted once: the parts of one
+    program (several algorithms, or Table 1's lanes with them) all carry its whole time."""
+    seconds = {}
+    for task, d in tasks.items():
+        for name, part in d["algorithms"].items():
+            if "source" not in part:
+                seconds[part.get("program") or (task, name)] = part["wall_s"]
+    return float(sum(seconds.values()))
+
+
+def fallbacks(curves: dict[str, dict[str, Any]], random_scores: dict[str, float]
+              ) -> dict[str, dict[str, tuple[float, float]]]:
+    """Algorithm -> task -> (best, last) of its seed-mean learning curve, for the tasks
+    where it rose above the random policy and then ended less than half as far above it."""
+    falls: dict[str, dict[str, tuple[float, float]]] = {}
+    for task, by_algorithm in curves.items():
+        for algorithm, curve in by_algorithm.items():
+            falls.setdefault(algorithm, {})
+            seeds = np.array([[np.nan if x is None else x for x in seed]
+                              for seed in curve["curves"]], np.float64)
+            points = [np.mean(column[np.isfinite(column)]) for column in seeds.T
+                      if np.isfinite(column).any()]
+            if not points:
+                continue
+            best, last, floor = float(np.max(points)), float(points[-1]), random_scores[task]
+            if best > floor and last - floor < 0.5 * (best - floor):
+                falls[algorithm][task] = (best, last)
+    return falls
+
+
 def write_compare(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
                   out: pathlib.Path, process_start: float) -> dict[str, Any] | None:
     """Writes compare.json, compare.md, compare_curves.json and figure3.png."""
@@ -1011,8 +1042,28 @@ def write_compare(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
                       False: "Disagree with the paper: PPO does not beat vanilla PG on at "
                              "least 6 of the 7 tasks.",
                       None: f"Partial: {len(tasks)} of the paper's 7 tasks."}[agree])
-    devices = sorted({a["device"] for d in tasks.values() for a in d["algorithms"].values()})
+    curves = {t: {a: {"steps": d["algorithms"][a]["curve_steps"],
+                      "curves": d["algorithms"][a]["curves"][a]} for a in algorithms}
+              for t, d in tasks.items()}
+    falls = fallbacks(curves, random_scores)
+    for algorithm, fell in falls.items():
+        if fell:
+            lines.append(f"{algorithm} fell back after its best point (its last curve point "
+                         "is less than half as far above the random policy as its best) on "
+                         + ", ".join(f"{_short(t)} ({best:.1f} -> {last:.1f})"
+                                     for t, (best, last) in fell.items())
+                         + ": there it learned, but did not keep what it learned.")
     spec = make_spec(args, next(iter(tasks)))
+    configs = {a: task_config(spec, **ALGORITHMS[a]) for a in algorithms}
+    sgd_steps = {a: c.num_epochs * c.num_minibatches for a, c in configs.items()}
+    any_config = next(iter(configs.values()))
+    batches = -(-any_config.total_steps // any_config.batch_size)
+    lines.append(f"Adam steps per batch of {any_config.batch_size:,} env steps: "
+                 + ", ".join(f"{a} {n}" for a, n in sgd_steps.items())
+                 + f"; over a run's {batches} batches that is "
+                 + ", ".join(f"{n * batches:,}" for n in sgd_steps.values())
+                 + " steps: the same samples, used for very different amounts of learning.")
+    devices = sorted({a["device"] for d in tasks.values() for a in d["algorithms"].values()})
     result = {
         "algorithms": {a: {"changes": ALGORITHMS[a], "note": ALGORITHM_NOTES[a],
                            "config": task_config(spec, **ALGORITHMS[a]).to_dict()}
@@ -1022,12 +1073,11 @@ def write_compare(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
         "normalized_per_task": normalized,
         "random_scores": random_scores,
         "ppo_beats": wins,
+        "fallbacks": falls,
         "verdict": {"text": lines},
         "ppo_source": {t: d["algorithms"].get("ppo_clip", {}).get("source", "own run")
                        for t, d in tasks.items()},
-        "wall_s": float(sum(a["wall_s"] for d in tasks.values()
-                            for name, a in d["algorithms"].items()
-                            if "source" not in a)),
+        "wall_s": _program_seconds(tasks),
         "elapsed_s": elapsed_seconds([a for d in tasks.values()
                                       for a in d["algorithms"].values() if "source" not in a]),
         "device": ", ".join(devices),
@@ -1037,9 +1087,6 @@ def write_compare(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
         "caveat": CAVEAT,
     }
     (out / "compare.json").write_text(json.dumps(result, indent=1, allow_nan=True))
-    curves = {t: {a: {"steps": d["algorithms"][a]["curve_steps"],
-                      "curves": d["algorithms"][a]["curves"][a]} for a in algorithms}
-              for t, d in tasks.items()}
     (out / "compare_curves.json").write_text(json.dumps(curves, allow_nan=True))
     (out / "compare.md").write_text(_compare_markdown(result))
     plot_figure3(curves, random_scores, out / "figure3.png")
@@ -1063,9 +1110,10 @@ def _compare_markdown(result: dict[str, Any]) -> str:
                      + f" | {result['random_scores'][task]:.1f} |")
     lines += ["", "## Agreement with the paper", ""]
     lines += [f"- {line}" for line in result["verdict"]["text"]]
-    lines += ["", f"Device {result['device']}; wall time {result['wall_s']:.0f} s of own runs "
-              f"summed ({_elapsed_text(result['elapsed_s'])}; PPO reused from Table 1 where "
-              "marked in compare.json).", "",
+    lines += ["", f"Device {result['device']}; wall time {result['wall_s']:.0f} s of own "
+              f"programs summed, each once ({_elapsed_text(result['elapsed_s'])}; PPO reused "
+              "from Table 1 where marked in compare.json; a program that also ran Table 1's "
+              "lanes is counted whole here and in Table 1's wall time).", "",
               "![Figure 3](figure3.png)", ""]
     return "\n".join(lines)
 

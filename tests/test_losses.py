@@ -105,6 +105,22 @@ def test_kl_requires_kl():
                             objective="kl")
 
 
+@pytest.mark.parametrize("objective", ["pg", "cpi", "clip", "kl", "clip_kl"])
+def test_mismatched_shapes_are_refused(objective):
+    # [8] against [8, 1] would broadcast to [8, 8] and average the wrong products.
+    column = _f32(ADVANTAGES)[:, None]
+    with pytest.raises(ValueError, match=r"log_prob \(8,\), advantages \(8, 1\)"):
+        ppo_jax.policy_loss(_f32(LOG_PROB), _f32(OLD_LOG_PROB), column, objective=objective,
+                            kl=_f32(LOG_PROB) * 0)
+
+
+@pytest.mark.parametrize("objective", ["kl", "clip_kl"])
+def test_mismatched_kl_shape_is_refused(objective):
+    with pytest.raises(ValueError, match=r"kl \(4,\)"):
+        ppo_jax.policy_loss(_f32(LOG_PROB), _f32(OLD_LOG_PROB), _f32(ADVANTAGES),
+                            objective=objective, kl=_f32(LOG_PROB)[:4])
+
+
 def test_unknown_objective_names_the_choices():
     with pytest.raises(ValueError, match="objective") as info:
         ppo_jax.policy_loss(_f32(LOG_PROB), _f32(OLD_LOG_PROB), _f32(ADVANTAGES),

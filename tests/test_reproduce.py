@@ -210,6 +210,31 @@ def test_table1_why_names_saturated_and_deciding_tasks():
     assert repro._best_text({n: 1.0 for n in "abcd"}) == "4 settings tied at 1.00"
 
 
+def test_fallbacks_finds_a_curve_that_rose_and_fell():
+    curves = {"brax/a": {
+        "kept": {"steps": [1, 2, 3], "curves": [[0.0, 80.0, 90.0], [0.0, 60.0, 70.0]]},
+        # seed mean 0 -> 100 -> 30: ends 30 above random (0) against its best 100
+        "fell": {"steps": [1, 2, 3], "curves": [[0.0, 100.0, 40.0], [0.0, 100.0, None]]},
+        "never": {"steps": [1, 2], "curves": [[-5.0, -3.0]]},  # never above random
+    }}
+    falls = repro.fallbacks(curves, {"brax/a": 0.0})
+    assert falls == {"kept": {}, "fell": {"brax/a": (100.0, 40.0)}, "never": {}}
+    # Half-way is the line: a last point at exactly half the best is not a fall.
+    curves["brax/a"]["fell"]["curves"] = [[0.0, 100.0, 50.0]]
+    assert repro.fallbacks(curves, {"brax/a": 0.0})["fell"] == {}
+
+
+def test_program_seconds_counts_a_shared_program_once():
+    fused = "table1:brax/a:vanilla_pg+a2c"
+    tasks = {
+        "brax/a": {"algorithms": {"ppo_clip": {"source": "table1", "wall_s": 50.0},
+                                  "vanilla_pg": {"program": fused, "wall_s": 300.0},
+                                  "a2c": {"program": fused, "wall_s": 300.0}}},
+        "brax/b": {"algorithms": {"vanilla_pg": {"wall_s": 20.0}, "a2c": {"wall_s": 30.0}}},
+    }
+    assert repro._program_seconds(tasks) == 350.0
+
+
 def test_binned_curve():
     steps, returns = repro.binned_curve(np.array([1.0, 3.0, 0.0, 8.0]),
                                         np.array([1.0, 1.0, 0.0, 2.0]), 10, 2)

@@ -412,3 +412,27 @@ def test_init_takes_an_integer_seed():
     chex.assert_trees_all_equal(from_int.params, from_key.params)
     assert not np.array_equal(jax.random.key_data(ppo_jax.init(config, 8).key),
                               jax.random.key_data(from_key.key))
+
+
+@pytest.mark.parametrize("key", ["7", 7.0, True, jax.random.split(jax.random.key(0), 2),
+                                 np.zeros(3, np.float32)])
+def test_init_refuses_what_is_not_one_key(key):
+    with pytest.raises(TypeError, match="^init: key must be one jax.random key or an integer "
+                                        "seed, got "):
+        ppo_jax.init(_config(), key)
+
+
+def test_init_takes_a_raw_key_and_vmaps_over_keys():
+    config = _config()
+    assert ppo_jax.init(config, jax.random.PRNGKey(3)).iteration == 0
+    states = jax.vmap(lambda key: ppo_jax.init(config, key))(
+        jax.random.split(jax.random.key(0), 2))
+    assert states.iteration.shape == (2,)
+
+
+def test_update_step_refuses_a_state_of_another_num_envs():
+    state = ppo_jax.init(_config(), 0)
+    other = _config(num_envs=2 * _config().num_envs)
+    with pytest.raises(ValueError, match=f"^state: holds {_config().num_envs} envs but the "
+                                         f"config's num_envs is {other.num_envs}"):
+        ppo_jax.make_update_step(other)(state)

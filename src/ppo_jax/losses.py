@@ -43,6 +43,15 @@ def policy_loss(log_prob: jax.Array, old_log_prob: jax.Array, advantages: jax.Ar
     if objective not in OBJECTIVES:
         raise ValueError(f"objective: unknown objective {objective!r}; choose one of: "
                          f"{', '.join(OBJECTIVES)}")
+    # Broadcasting between per-sample arrays of different shapes gives a wrong loss silently.
+    shapes = {"log_prob": jnp.shape(log_prob), "advantages": jnp.shape(advantages)}
+    if objective != "pg":
+        shapes["old_log_prob"] = jnp.shape(old_log_prob)
+    if objective in ("kl", "clip_kl") and kl is not None:
+        shapes["kl"] = jnp.shape(kl)
+    if len(set(shapes.values())) > 1:
+        raise ValueError("policy_loss: the per-sample arrays must have one shape, got "
+                         + ", ".join(f"{name} {shape}" for name, shape in shapes.items()))
     if objective == "pg":
         return -jnp.mean(log_prob * advantages)
     ratio = jnp.exp(log_prob - old_log_prob)

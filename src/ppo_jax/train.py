@@ -13,6 +13,7 @@ Everything is a pure function of an explicit `TrainState`; the config is static.
 from __future__ import annotations
 
 import functools
+import numbers
 from typing import Any
 
 import flax.struct
@@ -104,9 +105,23 @@ def init(config: PPOConfig, key: jax.Array | int, hyper: Hyperparams | None = No
       key: PRNG key, or an integer seed (taken as `jax.random.key(seed)`).
       hyper: traced coefficients; default `config.hyperparams()`.
     """
-    if isinstance(key, int) and not isinstance(key, bool):
-        key = jax.random.key(key)
+    if isinstance(key, numbers.Integral) and not isinstance(key, bool):
+        key = jax.random.key(int(key))
+    elif not _is_one_key(key):
+        raise TypeError("init: key must be one jax.random key or an integer seed, got "
+                        f"{type(key).__name__} {getattr(key, 'shape', '')} "
+                        f"{getattr(key, 'dtype', '')}".rstrip() + " (for several runs, "
+                        "jax.vmap over the keys)")
     return _initializer(config, sharding.resolve_mesh(config))(key, hyper)
+
+
+def _is_one_key(key: Any) -> bool:
+    """A typed key of shape () or a raw uint32 key of shape (2,) (also as a vmap tracer)."""
+    if not isinstance(key, jax.Array):
+        return False
+    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return key.shape == ()
+    return key.shape == (2,) and key.dtype == jnp.uint32
 
 
 @functools.lru_cache(maxsize=32)
@@ -319,6 +334,10 @@ def collect_fn(state: TrainState, config: PPOConfig, *, env: Env, networks: Netw
       The state with the env state, key and reward statistics moved on; the batch with the
       rewards to learn from (scaled); the finished episodes' sums; the mean raw reward.
     """
+    held = jnp.shape(state.discounted_return)
+    if held != (config.num_envs,):
+        raise ValueError(f"state: holds {held[0] if held else 'no'} envs but the config's "
+                         f"num_envs is {config.num_envs}; build it with init() of this config")
     low, high = environments.action_range(env)
     key, rollout_key = jax.random.split(state.key)
 
