@@ -246,6 +246,12 @@ class RunSpec(NamedTuple):
     minibatch_size: int
     steps: int
     seeds: tuple[int, ...]
+    reset: str = "random"
+
+
+# Spec keys added after results were first cached, with the value those results were made
+# with: a cached spec without the key matches a spec with this value.
+SPEC_DEFAULTS = {"reset": "random"}
 
 
 def task_config(spec: RunSpec, **changes: Any) -> ppo_jax.PPOConfig:
@@ -253,7 +259,7 @@ def task_config(spec: RunSpec, **changes: Any) -> ppo_jax.PPOConfig:
     values = dict(env=spec.task, backend=spec.backend, episode_length=spec.episode_length,
                   num_envs=spec.num_envs, unroll_length=spec.horizon // spec.num_envs,
                   num_minibatches=spec.horizon // spec.minibatch_size,
-                  total_steps=spec.steps, seed=0)
+                  total_steps=spec.steps, reset=spec.reset, seed=0)
     values.update(changes)
     return ppo_jax.make_config("paper_brax", **values)
 
@@ -342,7 +348,7 @@ class Cache:
             path = directory / f"{_slug(name)}.json"
             if path.exists():
                 data = json.loads(path.read_text())
-                if data.get("spec") == spec:
+                if {**SPEC_DEFAULTS, **(data.get("spec") or {})} == spec:
                     if directory != self.dir:
                         self.save(name, data)
                     return data
@@ -442,7 +448,9 @@ def job_spec(args: argparse.Namespace, job: Job) -> dict[str, Any]:
     """What the job's results depend on: cached results are reused only when it matches."""
     spec = make_spec(args, job.task)
     if job.kind == "random":
-        spec = spec._replace(num_envs=0, horizon=0, minibatch_size=0, steps=0, seeds=())
+        # Each of its episodes runs in its own env slot: no auto-reset, so no reset mode.
+        spec = spec._replace(num_envs=0, horizon=0, minibatch_size=0, steps=0, seeds=(),
+                             reset=SPEC_DEFAULTS["reset"])
         return _spec_dict(spec, episodes=args.random_episodes)
     if job.kind == "table1":
         return _spec_dict(spec, settings=args.settings)
@@ -868,6 +876,7 @@ def write_table1(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
     scores, normalized = normalized_scores(per_task, random_scores)
     devices = sorted({d["device"] for d in tasks.values()})
     task_info = {t: {"backend": d["spec"]["backend"], "episode_length": d["spec"]["episode_length"],
+                     "reset": d["spec"].get("reset", SPEC_DEFAULTS["reset"]),
                      "wall_s": d["wall_s"] + d["random_wall_s"], "compile_s": d["compile_s"],
                      "run_s": d["run_s"], "random_wall_s": d["random_wall_s"],
                      "sps": d["sps"], "env_steps_per_run": d["env_steps_per_run"],
@@ -963,11 +972,11 @@ def _table1_markdown(result: dict[str, Any]) -> str:
     lines.append("| random policy | " + " | ".join(
         f"{result['random_scores'][t]:.1f}" for t in tasks) + " |")
     lines += ["", "## Per task", "",
-              "| task | backend | episode length | runs | compile s | run s | env steps/s "
-              "(all lanes) | device | program |", "|---|---|---|---|---|---|---|---|---|"]
+              "| task | backend | episode length | reset | runs | compile s | run s | env "
+              "steps/s (all lanes) | device | program |", "|---" * 10 + "|"]
     for task, info in result["tasks"].items():
         lines.append(f"| {_short(task)} | {info['backend'] or 'own'} | "
-                     f"{info['episode_length'] or 'own'} | {info['runs']} | "
+                     f"{info['episode_length'] or 'own'} | {info['reset']} | {info['runs']} | "
                      f"{info['compile_s']:.1f} | {info['run_s']:.1f} | {info['sps']:,.0f} | "
                      f"{info['device']} | {info.get('program') or 'own'} |")
     if any(info.get("program") for info in result["tasks"].values()):
@@ -1191,6 +1200,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--episode-length-for", type=lambda s: _mapping(s, int), default={},
                         help="task=steps overrides of the time limit (default Gym v1's: "
                         "1000, reacher 50; our own envs keep their own)")
+    parser.add_argument("--reset", default="random", choices=ppo_jax.config.RESETS,
+                        help="auto-reset of the training runs (PPOConfig.reset; default "
+                        "random, a fresh start every episode, as Gym's tasks do)")
+    parser.add_argument("--reset-for", type=lambda s: _mapping(s, str), default={},
+                        help="task=mode overrides of --reset")
     parser.add_argument("--random-episodes", type=int, help="episodes of the random policy "
                         "(default 100; --toy 16)")
     parser.add_argument("--last-episodes", type=int, default=100,
@@ -1254,6 +1268,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         if backend not in ppo_jax.config.BACKENDS:
             parser.error(f"--backend-for: {task}={backend}: choose a backend from "
                          + ", ".join(ppo_jax.config.BACKENDS))
+    for task, mode in args.reset_for.items():
+        check_task("--reset-for", task)
+        if mode not in ppo_jax.config.RESETS:
+            parser.error(f"--reset-for: {task}={mode}: choose a reset from "
+                         + ", ".join(ppo_jax.config.RESETS))
     for task, length in args.episode_length_for.items():
         check_task("--episode-length-for", task)
         if length < 1:
@@ -1288,7 +1307,7 @@ def make_spec(args: argparse.Namespace, task: str) -> RunSpec:
         task, DEFAULT_EPISODE_LENGTHS.get(task, environments.BRAX_DEFAULT_EPISODE_LENGTH)
         if brax else None)
     return RunSpec(task, backend, length, args.num_envs, args.horizon, args.minibatch_size,
-                   args.steps, tuple(range(args.seeds)))
+                   args.steps, tuple(range(args.seeds)), args.reset_for.get(task, args.reset))
 
 
 def print_estimate(args: argparse.Namespace, jobs: list[Job]) -> float:

@@ -286,6 +286,28 @@ def test_finished_table1_leaves_one_comparison_program_per_task(tmp_path):
         "table1:brax/reacher", "compare:brax/reacher:vanilla_pg", "compare:brax/reacher:a2c"]
 
 
+def test_reset_mode_is_part_of_the_spec_and_old_results_mean_random(tmp_path):
+    def spec(*flags):
+        args = repro.parse_args(["--out", str(tmp_path), "--tasks", "brax/hopper", *flags])
+        return args, repro.job_spec(args, repro.Job("table1", "brax/hopper"))
+
+    args, default = spec()
+    assert default["reset"] == "random"
+    assert repro.task_config(repro.make_spec(args, "brax/hopper")).reset == "random"
+    rollout_args, rollout = spec("--reset-for", "brax/hopper=rollout")
+    assert rollout["reset"] == "rollout" and spec("--reset", "cached")[1]["reset"] == "cached"
+    assert repro.task_config(repro.make_spec(rollout_args, "brax/hopper")).reset == "rollout"
+    # Results cached before the spec had a reset key were made with random resets.
+    old = {k: v for k, v in default.items() if k != "reset"}
+    cache = repro.Cache(tmp_path, [], False)
+    cache.save("table1__brax_hopper", {"spec": old, "scores": {}})
+    assert cache.load("table1__brax_hopper", default) is not None
+    assert cache.load("table1__brax_hopper", rollout) is None
+    # The random policy's episodes never auto-reset: one cached result serves every mode.
+    random_job = repro.Job("random", "brax/hopper")
+    assert repro.job_spec(args, random_job) == repro.job_spec(rollout_args, random_job)
+
+
 def test_workers_get_the_longest_jobs_first():
     args = repro.parse_args(["--out", "unused"])
     jobs = repro.planned_jobs(args, repro.Cache(pathlib.Path("unused"), [], False))
@@ -446,6 +468,9 @@ def test_unknown_task_exits_2_naming_it(task, tmp_path, capsys):
     (["--backend-for", "brax/hopper=foo"],
      "--backend-for: brax/hopper=foo: choose a backend from generalized, mjx"),
     (["--backend-for", "brax/nope=mjx"], "--backend-for: unknown environment 'brax/nope'"),
+    (["--reset-for", "brax/hopper=fresh"],
+     "--reset-for: brax/hopper=fresh: choose a reset from random, rollout, cached"),
+    (["--reset-for", "brax/nope=rollout"], "--reset-for: unknown environment 'brax/nope'"),
     (["--episode-length-for", "brax/hopper=0"],
      "--episode-length-for: brax/hopper=0: must be positive"),
 ])

@@ -356,3 +356,29 @@ def test_benchmark_evaluator_ignores_what_an_env_computes_after_its_episode_ende
     # Slots ending at 3 score 3; slots meant to end at 5 hit NaN at 5 and keep 4.
     assert np.isfinite(mean) and mean == pytest.approx(np.mean(np.minimum(ends, 4.0)))
     assert set(ends) == {3.0, 5.0}, ends  # both kinds of slot are in the batch
+
+
+def test_bench_reset_times_every_mode_and_writes_the_report(tmp_path, capsys):
+    out = tmp_path / "reset.json"
+    bench = _script("bench_reset")
+    assert bench.main(["--tasks", "pendulum", "--lanes", "2", "--calls", "2",
+                       "--out", str(out)]) == 0
+    (row,) = json.loads(out.read_text())["rows"]
+    assert set(row["median_seconds"]) == {f"{mode} {part}" for mode in ("random", "rollout",
+                                                                        "cached")
+                                          for part in ("rollout", "iteration")}
+    assert all(seconds > 0 for seconds in row["median_seconds"].values())
+    assert row["lanes"] == 2 and row["iterations_per_run"] == 489
+    assert "pendulum: random/rollout " in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--lanes", "0"], "--lanes: must be a positive integer, got 0"),
+    (["--tasks", "nope"], "--tasks: unknown environment 'nope'"),
+])
+def test_bench_reset_refuses_bad_input_and_writes_nothing(tmp_path, capsys, argv, message):
+    with pytest.raises(SystemExit) as exit_info:
+        _script("bench_reset").main([*argv, "--out", str(tmp_path / "reset.json")])
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "reset.json").exists()

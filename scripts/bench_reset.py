@@ -1,0 +1,115 @@
+#!/usr/bin/env python3
+"""What each auto-reset mode costs in Table 1's programs: one iteration of the paper's shape.
+
+For each task, the "paper_brax" preset (64 actors x 32 steps, 32 minibatches, 10 epochs)
+runs as `--lanes` vmapped runs, as `reproduce_paper.py` runs a task's settings and seeds,
+once per reset mode (PPOConfig.reset). Per mode it times the rollout alone (`collect_fn`)
+and the whole iteration (rollout and SGD), calling the modes in turn so that drifts in
+clock or load hit all alike; the figures are medians. `random` computes an env.reset for
+every env at every step (a fresh start for each episode); `rollout` one per env slot per
+iteration; `cached` none.
+
+    python scripts/bench_reset.py --lanes 4 --out benchmarks/reset_cpu.json      # CPU
+    python scripts/bench_reset.py --out benchmarks/reset_gpu.json                 # GPU: 33 lanes
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import statistics
+import sys
+import time
+
+import jax
+
+import ppo_jax
+from ppo_jax import environments, train
+from ppo_jax.config import RESETS
+from ppo_jax.logging import write_json
+
+DEFAULT_TASKS = ("brax/inverted_double_pendulum?backend=mjx",
+                 "brax/inverted_pendulum?backend=mjx", "brax/hopper?backend=generalized")
+
+
+def _programs(config: ppo_jax.PPOConfig, lanes: int):
+    """The vmapped start states, rollout and whole iteration of `lanes` runs of `config`."""
+    env = train._env(config)
+    networks = train.make_networks(config, env.action_size)
+    keys = jax.random.split(jax.random.PRNGKey(0), lanes)
+    states = jax.jit(jax.vmap(lambda key: ppo_jax.init(config, key)))(keys)
+    collect = jax.jit(jax.vmap(functools.partial(train.collect_fn, config=config, env=env,
+                                                 networks=networks)))
+    step = jax.jit(jax.vmap(functools.partial(train.update_step_fn, config=config, env=env,
+                                              networks=networks)))
+    return states, {"rollout": lambda s: collect(s)[0], "iteration": lambda s: step(s)[0]}
+
+
+def bench_task(task: str, lanes: int, calls: int) -> dict:
+    programs = {}
+    for mode in RESETS:
+        config = ppo_jax.make_config("paper_brax", env=task, reset=mode)
+        states, fns = _programs(config, lanes)
+        for part, fn in fns.items():
+            start = time.perf_counter()
+            programs[mode, part] = [fn, jax.block_until_ready(fn(states))]  # compile, warm up
+            print(f"  {task} {mode:<8} {part:<9} compiled in "
+                  f"{time.perf_counter() - start:.1f} s", flush=True)
+    times = {key: [] for key in programs}
+    for _ in range(calls):
+        for key, entry in programs.items():
+            start = time.perf_counter()
+            entry[1] = jax.block_until_ready(entry[0](entry[1]))
+            times[key].append(time.perf_counter() - start)
+    medians = {f"{mode} {part}": statistics.median(times[mode, part])
+               for mode, part in programs}
+    iterations = -(-config.total_steps // config.batch_size)
+    return {
+        "task": task, "lanes": lanes, "num_envs": config.num_envs,
+        "unroll_length": config.unroll_length, "calls": calls,
+        "median_seconds": medians,
+        "random_over_rollout": {part: medians[f"random {part}"] / medians[f"rollout {part}"]
+                                for part in ("rollout", "iteration")},
+        "run_seconds_saved_by_rollout": (medians["random iteration"]
+                                         - medians["rollout iteration"]) * iterations,
+        "iterations_per_run": iterations,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS),
+                        help="env names, a backend in the name (default: %(default)s)")
+    parser.add_argument("--lanes", type=int, default=33,
+                        help="vmapped runs (Table 1: 11 settings x 3 seeds = 33)")
+    parser.add_argument("--calls", type=int, default=10, help="timed calls per variant")
+    parser.add_argument("--out", default="benchmarks/reset.json")
+    args = parser.parse_args(argv)
+    for flag, value in (("--lanes", args.lanes), ("--calls", args.calls)):
+        if value < 1:
+            parser.error(f"{flag}: must be a positive integer, got {value}")
+    for task in args.tasks:
+        try:
+            environments.check_env_name(task)
+        except ValueError as error:
+            parser.error(f"--tasks: {str(error).removeprefix('env: ')}")
+    rows = []
+    for task in args.tasks:
+        rows.append(bench_task(task, args.lanes, args.calls))
+        row = rows[-1]
+        for name, seconds in row["median_seconds"].items():
+            print(f"{task} {name:>18}: {seconds * 1e3:8.1f} ms")
+        print(f"{task}: random/rollout {row['random_over_rollout']['rollout']:.2f} (rollout), "
+              f"{row['random_over_rollout']['iteration']:.2f} (iteration); a 1M-step run "
+              f"{row['run_seconds_saved_by_rollout']:.0f} s shorter with rollout resets",
+              flush=True)
+    report = {"device": jax.devices()[0].device_kind, "platform": jax.default_backend(),
+              "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+              "jax": jax.__version__, "rows": rows}
+    write_json(args.out, report)
+    print(f"wrote {args.out} ({report['platform']}: {report['device']})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
