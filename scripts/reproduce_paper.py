@@ -805,7 +805,8 @@ def _table1_why(normalized: dict[str, dict[str, list[float]]],
     means = {t: {n: float(np.mean(v)) for n, v in by.items()} for t, by in normalized.items()}
     lines = []
     saturated = [t for t, m in means.items()
-                 if min(v for n, v in m.items() if n != "no_clip") >= saturated_at]
+                 if min((v for n, v in m.items() if n != "no_clip"), default=-math.inf)
+                 >= saturated_at]
     deciding = [t for t in means if t not in saturated]
     if saturated:
         lines.append(f"Saturated: on {', '.join(_short(t) for t in saturated)} every setting "

@@ -206,6 +206,10 @@ def test_table1_why_names_saturated_and_deciding_tasks():
     assert "comes from b (best clip_0.2)." in saturated
     assert no_clip.startswith("no_clip ends within 0.1 of the random policy on 2 of 3 tasks "
                               "and below it on 1 (b)")
+    only_no_clip = repro._table1_why({"brax/a": {"no_clip": [0.0]}})
+    assert only_no_clip == ["no_clip ends within 0.1 of the random policy on 1 of 1 tasks and "
+                            "below it on 0; the paper's negative average means its unclipped "
+                            "runs ended worse than random on some tasks."]
     assert repro._best_text({"x": 1.0, "y": 0.998, "z": 0.5}) == "x = y"
     assert repro._best_text({n: 1.0 for n in "abcd"}) == "4 settings tied at 1.00"
 

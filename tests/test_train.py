@@ -425,6 +425,7 @@ def test_init_refuses_what_is_not_one_key(key):
 def test_init_takes_a_raw_key_and_vmaps_over_keys():
     config = _config()
     assert ppo_jax.init(config, jax.random.PRNGKey(3)).iteration == 0
+    assert ppo_jax.init(config, np.asarray(jax.random.PRNGKey(3))).iteration == 0
     states = jax.vmap(lambda key: ppo_jax.init(config, key))(
         jax.random.split(jax.random.key(0), 2))
     assert states.iteration.shape == (2,)

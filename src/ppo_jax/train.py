@@ -116,8 +116,9 @@ def init(config: PPOConfig, key: jax.Array | int, hyper: Hyperparams | None = No
 
 
 def _is_one_key(key: Any) -> bool:
-    """A typed key of shape () or a raw uint32 key of shape (2,) (also as a vmap tracer)."""
-    if not isinstance(key, jax.Array):
+    """A typed key of shape () or a raw uint32 key of shape (2,), as a jax or numpy array
+    (also as a vmap tracer)."""
+    if not (hasattr(key, "shape") and hasattr(key, "dtype")):
         return False
     if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
         return key.shape == ()
