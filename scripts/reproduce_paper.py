@@ -21,7 +21,10 @@ Paper hyperparameters (Table 3): horizon 2048 split across ``--num-envs`` actors
 steps), Adam 3e-4, 10 epochs, minibatch 64, gamma 0.99, lambda 0.95, 64-64 tanh policy with
 state-independent log std, separate 64-64 value net, no entropy bonus, KL beta starting at 1;
 the library's defaults for the rest (observation and reward normalisation, advantage
-normalisation, gradient-norm clip 0.5, Adam eps 1e-5, no learning-rate annealing).
+normalisation, gradient-norm clip 0.5, Adam eps 1e-5, no learning-rate annealing), and a
+fresh random start for every episode (``--reset random``; ``--reset rollout`` or
+``--reset-for task=rollout`` draws one per env slot per iteration, which costs less where
+an env.reset is dear: ``scripts/bench_reset.py``).
 
 A run's score is the mean return of its last 100 finished episodes, computed from the
 per-iteration episode sums (the runs keep no per-episode returns): whole iterations are
