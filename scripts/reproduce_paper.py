@@ -352,6 +352,7 @@ class Cache:
             if path.exists():
                 data = json.loads(path.read_text())
                 if {**SPEC_DEFAULTS, **(data.get("spec") or {})} == spec:
+                    data["spec"] = spec  # with the defaults of keys added since it was saved
                     if directory != self.dir:
                         self.save(name, data)
                     return data
@@ -880,7 +881,7 @@ def write_table1(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
     scores, normalized = normalized_scores(per_task, random_scores)
     devices = sorted({d["device"] for d in tasks.values()})
     task_info = {t: {"backend": d["spec"]["backend"], "episode_length": d["spec"]["episode_length"],
-                     "reset": d["spec"].get("reset", SPEC_DEFAULTS["reset"]),
+                     "reset": d["spec"]["reset"],
                      "wall_s": d["wall_s"] + d["random_wall_s"], "compile_s": d["compile_s"],
                      "run_s": d["run_s"], "random_wall_s": d["random_wall_s"],
                      "sps": d["sps"], "env_steps_per_run": d["env_steps_per_run"],
@@ -1079,7 +1080,7 @@ def write_compare(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
     devices = sorted({a["device"] for d in tasks.values() for a in d["algorithms"].values()})
     result = {
         "algorithms": {a: {"changes": ALGORITHMS[a], "note": ALGORITHM_NOTES[a],
-                           "config": task_config(spec, **ALGORITHMS[a]).to_dict()}
+                           "config": configs[a].to_dict()}
                        for a in algorithms},
         "per_task": per_task,
         "mean_per_task": means,
@@ -1267,16 +1268,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
     for task in args.tasks:
         check_task("--tasks", task)
-    for task, backend in args.backend_for.items():
-        check_task("--backend-for", task)
-        if backend not in ppo_jax.config.BACKENDS:
-            parser.error(f"--backend-for: {task}={backend}: choose a backend from "
-                         + ", ".join(ppo_jax.config.BACKENDS))
-    for task, mode in args.reset_for.items():
-        check_task("--reset-for", task)
-        if mode not in ppo_jax.config.RESETS:
-            parser.error(f"--reset-for: {task}={mode}: choose a reset from "
-                         + ", ".join(ppo_jax.config.RESETS))
+    for flag, mapping, choices, noun in (
+            ("--backend-for", args.backend_for, ppo_jax.config.BACKENDS, "backend"),
+            ("--reset-for", args.reset_for, ppo_jax.config.RESETS, "reset")):
+        for task, value in mapping.items():
+            check_task(flag, task)
+            if value not in choices:
+                parser.error(f"{flag}: {task}={value}: choose a {noun} from "
+                             + ", ".join(choices))
     for task, length in args.episode_length_for.items():
         check_task("--episode-length-for", task)
         if length < 1:
