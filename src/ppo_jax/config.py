@@ -147,6 +147,13 @@ class PPOConfig:
     log_every: int = _field(1, "iterations between metric lines")
     eval_every: int = _field(0, "iterations between deterministic evaluations (0: never)")
     eval_episodes: int = _field(16, "episodes per evaluation (run in parallel)")
+    eval_inline: bool = _field(
+        False, "run the evaluations inside the training rollout: eval_episodes extra env "
+        "slots step a frozen copy of the policy (its mode) in the same vmapped env.step as "
+        "the training envs, so an evaluation costs almost no time, and its result comes "
+        "ceil(episode_length / unroll_length) iterations after the snapshot it evaluates "
+        "(eval_every must be at least that); one device only. The run's last evaluation "
+        "is a separate one")
     checkpoint_every: int = _field(0, "iterations between checkpoints (0: only at the end)")
     keep_checkpoints: int = _field(3, "checkpoints to keep")
 
@@ -231,6 +238,8 @@ def validate(config: PPOConfig) -> None:
         value = getattr(c, name)
         _check(isinstance(value, int) and value >= 0, name,
                f"must be a non-negative integer, got {value!r}")
+    _check(not c.eval_inline or c.eval_every > 0, "eval_inline",
+           "needs eval_every > 0 (iterations between the snapshots it evaluates)")
     if c.episode_length is not None:
         _check(isinstance(c.episode_length, int) and c.episode_length > 0, "episode_length",
                f"must be a positive integer or None, got {c.episode_length!r}")

@@ -1,19 +1,21 @@
-"""Evaluation: run the (deterministic or stochastic) policy for whole episodes in parallel."""
+"""Evaluation: run the (deterministic or stochastic) policy for whole episodes in parallel,
+either as a program of its own or inline, riding in the training rollout (`InlineEval`)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from typing import Any
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax.envs.base import Env
+from brax.envs.base import Env, State
 
-from ppo_jax import environments
+from ppo_jax import environments, normalization
 from ppo_jax.config import PPOConfig
 from ppo_jax.networks import make_networks
-from ppo_jax.rollout import policy_action
+from ppo_jax.rollout import PassengerSteps, policy_action
 
 # `(obs [E, obs_dim], key) -> action [E, action_dim]`, the action inside the env's range.
 ActFn = Callable[[jax.Array, jax.Array], jax.Array]
@@ -82,6 +84,105 @@ def make_evaluator(config: PPOConfig, num_episodes: int | None = None,
         return run_episodes(env, act, key, num_episodes, episode_length)
 
     return jax.jit(evaluate)
+
+
+@flax.struct.dataclass
+class InlineEval:
+    """An evaluation riding in the training rollout (`PPOConfig.eval_inline`).
+
+    `eval_episodes` env slots step a frozen snapshot of the policy (its mode) beside the
+    training envs; each slot's first episode after the snapshot is the evaluation's. The
+    snapshot is taken at the start of every iteration `i` with `i % eval_every == 0`; every
+    slot has finished its episode `inline_delay` iterations later, when `returns` and
+    `lengths` hold the result (the runner reads them then).
+    """
+
+    env_state: State
+    policy_params: Any
+    obs_stats: normalization.RunningStats
+    returns: jax.Array   # [E] return of each slot's first episode (where finished)
+    lengths: jax.Array   # [E]
+    finished: jax.Array  # [E] bool
+    key: jax.Array
+
+
+def inline_delay(config: PPOConfig, env: Env) -> int:
+    """Iterations from an inline evaluation's snapshot to its result: enough rollout steps
+    for an episode of the time limit, `ceil(episode_length / unroll_length)`."""
+    return -(-episode_length_of(config, env) // config.unroll_length)
+
+
+def check_inline(config: PPOConfig, env: Env, mesh: Any) -> None:
+    """ValueError, naming the field, where `config.eval_inline` cannot run as asked."""
+    if not config.eval_inline:
+        return
+    if mesh is not None:
+        raise ValueError("eval_inline: runs on one device; set devices=1 or evaluate "
+                         "separately (eval_inline=False)")
+    delay = inline_delay(config, env)
+    if config.eval_every < delay:
+        raise ValueError(f"eval_every: an inline evaluation takes ceil(episode_length / "
+                         f"unroll_length) = ceil({episode_length_of(config, env)} / "
+                         f"{config.unroll_length}) = {delay} iterations, so eval_every must "
+                         f"be at least {delay}, got {config.eval_every}")
+
+
+def _fresh_inline(config: PPOConfig, env: Env, key: jax.Array, policy_params: Any,
+                  obs_stats: normalization.RunningStats) -> InlineEval:
+    key, reset_key = jax.random.split(key)
+    count = config.eval_episodes
+    zeros = jnp.zeros((count,), jnp.float32)
+    return InlineEval(jax.vmap(env.reset)(jax.random.split(reset_key, count)), policy_params,
+                      obs_stats, zeros, zeros, jnp.zeros((count,), bool), key)
+
+
+def init_inline(config: PPOConfig, env: Env, key: jax.Array, policy_params: Any,
+                obs_stats: normalization.RunningStats) -> InlineEval | None:
+    """The inline evaluation's starting state (None without `config.eval_inline`)."""
+    if not config.eval_inline:
+        return None
+    return _fresh_inline(config, env, key, policy_params, obs_stats)
+
+
+def start_inline(evaluation: InlineEval, config: PPOConfig, env: Env, iteration: jax.Array,
+                 policy_params: Any, obs_stats: normalization.RunningStats) -> InlineEval:
+    """At iterations `i % eval_every == 0`: a new evaluation of this policy, fresh starts
+    in every slot; otherwise `evaluation` unchanged."""
+    return jax.lax.cond(iteration % config.eval_every == 0,
+                        lambda: _fresh_inline(config, env, evaluation.key, policy_params,
+                                              obs_stats),
+                        lambda: evaluation)
+
+
+def inline_passengers(evaluation: InlineEval, config: PPOConfig, networks: Any,
+                      env: Env) -> tuple[State, ActFn]:
+    """The `rollout` passengers of `evaluation`: its env slots and the snapshot's mode."""
+    low, high = environments.action_range(env)
+
+    def act(obs):
+        return policy_action(networks.policy, evaluation.policy_params, evaluation.obs_stats,
+                             obs, None, normalize=config.normalize_observations,
+                             obs_clip=config.obs_clip, squash=config.squash,
+                             action_low=low, action_high=high).action
+
+    return evaluation.env_state, act
+
+
+def record_inline(evaluation: InlineEval, env_state: State, seen: PassengerSteps
+                  ) -> InlineEval:
+    """`evaluation` after a rollout: the slots' new state, and the first episode each slot
+    ended (if it had not ended one since the snapshot)."""
+    ended = seen.done > 0
+    first = ended & (jnp.cumsum(ended, axis=0) == 1) & ~evaluation.finished[None]
+    got = jnp.any(first, axis=0)
+
+    def pick(values, old):
+        return jnp.where(got, jnp.sum(jnp.where(first, values, 0.0), axis=0), old)
+
+    return evaluation.replace(env_state=env_state,
+                              returns=pick(seen.ended_return, evaluation.returns),
+                              lengths=pick(seen.ended_length, evaluation.lengths),
+                              finished=evaluation.finished | got)
 
 
 def make_policy_evaluator(config: PPOConfig, policy: Callable[..., jax.Array],

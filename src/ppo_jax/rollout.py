@@ -63,8 +63,19 @@ class EpisodeSums(NamedTuple):
     nan_count: jax.Array
 
 
+class PassengerSteps(NamedTuple):
+    """What the passenger slots of a rollout saw, time-major `[T, E]`."""
+
+    done: jax.Array          # 1 where an episode ended at step t
+    ended_return: jax.Array  # the return of the episode that ended there
+    ended_length: jax.Array  # its length
+
+
 def rollout(env: Env, env_state: State, act: Callable[[jax.Array, jax.Array], PolicyOutput],
-            key: jax.Array, unroll_length: int) -> tuple[State, Transition, EpisodeSums]:
+            key: jax.Array, unroll_length: int,
+            passengers: tuple[State, Callable[[jax.Array], jax.Array]] | None = None
+            ) -> tuple[State, Transition, EpisodeSums,
+                       tuple[State, PassengerSteps] | None]:
     """Runs `unroll_length` steps of `act` in the batched `env_state`.
 
     Args:
@@ -73,11 +84,20 @@ def rollout(env: Env, env_state: State, act: Callable[[jax.Array, jax.Array], Po
       act: `(obs [B, obs_dim], key) -> PolicyOutput`.
       key: PRNG key.
       unroll_length: T.
+      passengers: optional `(state [E], act)`: E more env slots, stepped in the same vmapped
+        `env.step` call as the B (their states are joined once per rollout, not per step),
+        acting by `act(obs [E, obs_dim]) -> action [E, action_dim]`. They add nothing to the
+        batch or the sums (the inline evaluation rides here).
 
     Returns:
-      The env state after T steps, the `Transition` batch and the episode sums.
+      The env state after T steps, the `Transition` batch, the episode sums and, with
+      passengers, their state after T steps and their `PassengerSteps` (else None).
     """
     step = jax.vmap(env.step)
+    num_envs = jax.tree.leaves(env_state)[0].shape[0]
+    if passengers is not None:
+        env_state = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), env_state,
+                                 passengers[0])
     # reset="rollout": fresh start states for this rollout, one env.reset per slot.
     refresh_starts = getattr(env, "refresh_starts", None)
     if refresh_starts is not None:
@@ -85,18 +105,31 @@ def rollout(env: Env, env_state: State, act: Callable[[jax.Array, jax.Array], Po
 
     def one_step(carry, step_key):
         state = carry
-        out = act(state.obs, step_key)
-        next_state = step(state, out.action)
-        truncation = next_state.info["truncation"]
-        termination = next_state.done * (1.0 - truncation)
-        transition = Transition(state.obs, out.raw_action, out.log_prob, next_state.reward,
-                                termination, truncation, next_state.info["final_obs"])
-        ended = next_state.done
-        sums = EpisodeSums(jnp.sum(ended), jnp.sum(ended * next_state.info["ended_return"]),
-                           jnp.sum(ended * next_state.info["ended_length"]),
-                           jnp.sum(next_state.info["nan"]))
-        return next_state, (transition, sums)
+        out = act(state.obs[:num_envs], step_key)
+        action = out.action
+        if passengers is not None:
+            action = jnp.concatenate([action, passengers[1](state.obs[num_envs:])])
+        next_state = step(state, action)
+        info = next_state.info
+        ours = slice(None, num_envs)
+        truncation = info["truncation"][ours]
+        termination = next_state.done[ours] * (1.0 - truncation)
+        transition = Transition(state.obs[ours], out.raw_action, out.log_prob,
+                                next_state.reward[ours], termination, truncation,
+                                info["final_obs"][ours])
+        ended = next_state.done[ours]
+        sums = EpisodeSums(jnp.sum(ended), jnp.sum(ended * info["ended_return"][ours]),
+                           jnp.sum(ended * info["ended_length"][ours]),
+                           jnp.sum(info["nan"][ours]))
+        rest = slice(num_envs, None)
+        seen = PassengerSteps(next_state.done[rest], info["ended_return"][rest],
+                              info["ended_length"][rest])
+        return next_state, (transition, sums, seen)
 
     keys = jax.random.split(key, unroll_length)
-    env_state, (transitions, sums) = jax.lax.scan(one_step, env_state, keys)
-    return env_state, transitions, jax.tree.map(jnp.sum, sums)
+    env_state, (transitions, sums, seen) = jax.lax.scan(one_step, env_state, keys)
+    riders = None
+    if passengers is not None:
+        riders = (jax.tree.map(lambda a: a[num_envs:], env_state), seen)
+        env_state = jax.tree.map(lambda a: a[:num_envs], env_state)
+    return env_state, transitions, jax.tree.map(jnp.sum, sums), riders

@@ -47,7 +47,7 @@ from ppo_jax import checkpoint as checkpoint_lib
 from ppo_jax import environments
 from ppo_jax import logging as log_lib
 from ppo_jax.config import PPOConfig
-from ppo_jax.evaluate import make_evaluator
+from ppo_jax.evaluate import inline_delay, make_evaluator
 from ppo_jax.train import TrainState, init, make_update_step, update_step_fn
 
 CONFIG_FILE = "config.json"
@@ -114,8 +114,11 @@ def load_config(out_dir: str | os.PathLike, field: str | None = None) -> PPOConf
 def config_differences(saved: PPOConfig, given: PPOConfig) -> list[str]:
     """Names of the fields whose values differ and that a resume may not change."""
     diffs = []
+    # An inline evaluation's slots and schedule are part of the train state.
+    inline = saved.eval_inline or given.eval_inline
     for field in dataclasses.fields(PPOConfig):
-        if field.name in RESUMABLE_CHANGES:
+        if field.name in RESUMABLE_CHANGES and not (
+                inline and field.name in ("eval_every", "eval_episodes")):
             continue
         if getattr(saved, field.name) != getattr(given, field.name):
             diffs.append(f"{field.name} ({getattr(saved, field.name)!r} in the run, "
@@ -217,7 +220,8 @@ class _Boundary:
 
     `metrics` are the per-iteration metrics since the previous boundary, `eval_returns`
     the evaluation dispatched with it (None when none is due or it waits for the finite
-    check); all still device arrays.
+    check), of the parameters after iteration `eval_of` (an inline evaluation's are older
+    than the boundary); all still device arrays.
     The state is kept for the checkpoint (the step does not donate its input buffers).
     """
 
@@ -228,6 +232,7 @@ class _Boundary:
     checkpoint: bool
     evaluate: bool
     eval_returns: jax.Array | None
+    eval_of: int
 
 
 def _check_finite(fetched: list[dict[str, np.ndarray]], first_iteration: int,
@@ -381,6 +386,8 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
         # meanwhile (lower+compile fills the cache that `evaluator(...)` then hits).
         eval_compile = None if evaluator is None else BackgroundCompile(
             evaluator.lower, state.params, state.obs_stats, eval_stream)
+        delay = (inline_delay(config, environments.make_env_from_config(config))
+                 if config.eval_inline else 0)
         compiling = early_compile or BackgroundCompile(update_step.lower, state)
         compiled, compile_s = compiling.result()
         if debug_nans:  # through `jit`, which JAX checks (it does not check `compiled`)
@@ -423,6 +430,7 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
                     last_eval = float(np.mean(returns))
                     row["eval_return"] = last_eval
                     row["eval_return_std"] = float(np.std(returns))
+                    row["eval_iteration"] = due.eval_of
                 row["compile_s"] = compile_s
                 metrics_log.write(row)
                 for sink in sinks:
@@ -456,8 +464,13 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
             at_end = iteration == config.num_iterations
             stopping = bool(stop) or (max_iterations is not None
                                       and this_call >= max_iterations)
-            eval_due = evaluator is not None and (iteration % config.eval_every == 0
-                                                  or at_end)
+            # Separate: every eval_every iterations and at the end. Inline: the result of the
+            # snapshot `inline_delay` iterations back; at the end, a separate one.
+            separate_due = evaluator is not None and (at_end or (
+                not config.eval_inline and iteration % config.eval_every == 0))
+            inline_due = (config.eval_inline and not separate_due and iteration >= delay
+                          and (iteration - delay) % config.eval_every == 0)
+            eval_due = separate_due or inline_due
             log_due = iteration % config.log_every == 0 or eval_due or at_end
             checkpoint_due = (at_end or stopping or (
                 config.checkpoint_every and iteration % config.checkpoint_every == 0))
@@ -465,8 +478,13 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
                 continue
             # Under --debug-nans nothing waits, and nothing is evaluated before its check.
             defer = not (at_end or stopping or debug_nans)
+            if inline_due:
+                returns, eval_of = state.evaluation.returns, iteration - delay
+            else:
+                returns = evaluate(iteration, state) if separate_due and defer else None
+                eval_of = iteration
             due = _Boundary(iteration, state, pending, log_due, bool(checkpoint_due), eval_due,
-                            evaluate(iteration, state) if eval_due and defer else None)
+                            returns, eval_of)
             pending = []
             if defer:
                 deferred = due

@@ -23,7 +23,7 @@ import optax
 from brax.envs.base import Env, State
 from jax.sharding import Mesh
 
-from ppo_jax import distributions, environments, losses, normalization, sharding
+from ppo_jax import distributions, environments, evaluate, losses, normalization, sharding
 from ppo_jax.config import Hyperparams, PPOConfig, check_batch_shape
 from ppo_jax.gae import gae as compute_gae
 from ppo_jax.gae import segments
@@ -49,6 +49,11 @@ class TrainState:
     env_state: State                          # batched env state; obs are the current obs
     key: jax.Array
     iteration: jax.Array                      # int32 iterations done
+    evaluation: evaluate.InlineEval | None = None  # inline evaluation (config.eval_inline)
+
+
+# fold_in constant of the inline evaluation's key stream.
+_INLINE_EVAL_STREAM = 0x6576616C
 
 
 def _optimizer(config: PPOConfig) -> optax.GradientTransformation:
@@ -79,10 +84,15 @@ def _init_state(config: PPOConfig, key: jax.Array, hyper: Hyperparams | None = N
     obs_dim = env_state.obs.shape[-1]
     params = networks.init(net_key, obs_dim)
     hyper = config.hyperparams() if hyper is None else hyper
+    obs_stats = normalization.init((obs_dim,))
+    # Its own stream (folded in, not split off), so the runs' other streams are unchanged.
+    evaluation = evaluate.init_inline(config, env,
+                                      jax.random.fold_in(key, _INLINE_EVAL_STREAM),
+                                      params.policy, obs_stats)
     return TrainState(
         params=params,
         opt_state=_optimizer(config).init(params),
-        obs_stats=normalization.init((obs_dim,)),
+        obs_stats=obs_stats,
         return_stats=normalization.init(()),
         discounted_return=jnp.zeros((config.num_envs,), jnp.float32),
         kl_beta=jnp.asarray(config.kl_beta if kl_beta is None else kl_beta, jnp.float32),
@@ -90,6 +100,7 @@ def _init_state(config: PPOConfig, key: jax.Array, hyper: Hyperparams | None = N
         env_state=env_state,
         key=key,
         iteration=jnp.zeros((), jnp.int32),
+        evaluation=evaluation,
     )
 
 
@@ -134,6 +145,8 @@ def _initializer(config: PPOConfig, mesh: Mesh | None) -> Any:
     each of its many small ops on its own (brax/ant on mjx, 256 envs, 2-core CPU: 52.7 s
     eager against 17.6 s jitted for the first init).
     """
+    if config.eval_inline:
+        evaluate.check_inline(config, _env(config), mesh)
     if mesh is None:
         return jax.jit(functools.partial(_init_state, config))
     shardings = _state_shardings(config, mesh)
@@ -339,6 +352,13 @@ def collect_fn(state: TrainState, config: PPOConfig, *, env: Env, networks: Netw
     if held != (config.num_envs,):
         raise ValueError(f"state: holds {held[0] if held else 'no'} envs but the config's "
                          f"num_envs is {config.num_envs}; build it with init() of this config")
+    evaluation = state.evaluation
+    if (evaluation is not None) != config.eval_inline or (
+            evaluation is not None and evaluation.returns.shape != (config.eval_episodes,)):
+        held = "no" if evaluation is None else f"{evaluation.returns.shape[0]} slots of an"
+        raise ValueError(f"state: holds {held} inline evaluation but the config has "
+                         f"eval_inline={config.eval_inline}, eval_episodes="
+                         f"{config.eval_episodes}; build it with init() of this config")
     low, high = environments.action_range(env)
     key, rollout_key = jax.random.split(state.key)
 
@@ -348,9 +368,16 @@ def collect_fn(state: TrainState, config: PPOConfig, *, env: Env, networks: Netw
                              obs_clip=config.obs_clip, squash=config.squash,
                              action_low=low, action_high=high)
 
-    env_state, batch, sums = rollout(env, state.env_state, act, rollout_key,
-                                     config.unroll_length)
-    state = state.replace(env_state=env_state, key=key)
+    passengers = None
+    if evaluation is not None:
+        evaluation = evaluate.start_inline(evaluation, config, env, state.iteration,
+                                  state.params.policy, state.obs_stats)
+        passengers = evaluate.inline_passengers(evaluation, config, networks, env)
+    env_state, batch, sums, riders = rollout(env, state.env_state, act, rollout_key,
+                                             config.unroll_length, passengers)
+    if riders is not None:
+        evaluation = evaluate.record_inline(evaluation, *riders)
+    state = state.replace(env_state=env_state, key=key, evaluation=evaluation)
     batch = sharding.constrain_batch(batch, mesh, axis=1)
     rewards, state = _scale_rewards(state, batch, config)
     return state, batch._replace(rewards=rewards), sums, jnp.mean(batch.rewards)
@@ -418,6 +445,7 @@ def make_update_step(config: PPOConfig, *, mesh: Mesh | None = None, donate: boo
     env = _env(config)
     networks = make_networks(config, env.action_size)
     mesh = sharding.resolve_mesh(config) if mesh is None else mesh
+    evaluate.check_inline(config, env, mesh)
     step = functools.partial(update_step_fn, config=config, env=env, networks=networks,
                              mesh=mesh)
     donate_argnums = (0,) if donate else ()
