@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import ppo_jax
-from ppo_jax import environments, evaluate, runner
+from ppo_jax import environments, evaluate, plotting, runner
 from ppo_jax.networks import make_networks
 from ppo_jax.rollout import policy_action
 
@@ -107,6 +107,8 @@ def test_runner_logs_each_inline_result_with_the_iteration_it_evaluates(tmp_path
     evals = [(row["iteration"], row["eval_iteration"]) for row in rows if "eval_return" in row]
     # Snapshots at 0, 3 and 6 report at 3, 6 and 9; the end (10) is a separate evaluation.
     assert evals == [(3, 0), (6, 3), (9, 6), (10, 10)]
+    assert all(row["eval_step"] == row["eval_iteration"] * config.batch_size
+               for row in rows if "eval_return" in row)
     assert all(np.isfinite(row["eval_return"]) for row in rows if "eval_return" in row)
     assert result.final_eval_return == rows[-1]["eval_return"]
 
@@ -152,3 +154,10 @@ def test_resume_may_not_change_the_inline_schedule():
     assert diffs == ["eval_every (3 in the run, 6 now)"]
     plain = config.replace(eval_inline=False)
     assert runner.config_differences(plain, plain.replace(eval_every=6)) == []
+
+
+def test_plots_read_old_runs_eval_at_the_rows_step(tmp_path):
+    path = tmp_path / "metrics.jsonl"
+    path.write_text('{"step": 10, "eval_return": 1.0}\n{"step": 20, "episode_return": 2.0}\n')
+    columns = plotting.read_metrics(path)
+    np.testing.assert_array_equal(columns["eval_step"], [10, 20])

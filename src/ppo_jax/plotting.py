@@ -31,14 +31,15 @@ SPREADS = ("minmax", "std", "none")
 PANELS: tuple[tuple[str, tuple[str, ...], str, str], ...] = (
     ("return vs env steps", ("episode_return",), "step", "episode return"),
     ("return vs wall time", ("episode_return",), "wall_s", "episode return"),
-    ("deterministic evaluation", ("eval_return",), "step", "eval return"),
+    ("deterministic evaluation", ("eval_return",), "eval_step", "eval return"),
     ("entropy", ("entropy",), "step", "entropy (nats)"),
     ("policy loss", ("policy_loss",), "step", "policy loss"),
     ("value loss", ("value_loss",), "step", "value loss"),
     ("KL (solid: approx_kl, dashed: kl_final)", ("approx_kl", "kl_final"), "step", "KL"),
     ("clip fraction", ("clip_fraction",), "step", "fraction of samples clipped"),
 )
-_X_LABELS = {"step": "env steps", "wall_s": "wall time (s, compile included)"}
+_X_LABELS = {"step": "env steps", "eval_step": "env steps of the evaluated policy",
+             "wall_s": "wall time (s, compile included)"}
 
 
 @dataclasses.dataclass
@@ -81,7 +82,12 @@ def read_metrics(path: str | os.PathLike) -> dict[str, np.ndarray]:
     def number(value: Any) -> float:
         return float(value) if isinstance(value, (int, float)) else np.nan
 
-    return {key: np.array([number(row.get(key)) for row in rows], np.float64) for key in keys}
+    columns = {key: np.array([number(row.get(key)) for row in rows], np.float64)
+               for key in keys}
+    # Runs from before `eval_step` was logged evaluated the policy of the row's own step.
+    if "eval_return" in columns and "eval_step" not in columns and "step" in columns:
+        columns["eval_step"] = columns["step"]
+    return columns
 
 
 def find_runs(path: str | os.PathLike) -> list[str]:

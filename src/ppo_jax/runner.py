@@ -431,6 +431,7 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
                     row["eval_return"] = last_eval
                     row["eval_return_std"] = float(np.std(returns))
                     row["eval_iteration"] = due.eval_of
+                    row["eval_step"] = due.eval_of * batch_size
                 row["compile_s"] = compile_s
                 metrics_log.write(row)
                 for sink in sinks:
