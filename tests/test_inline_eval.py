@@ -113,6 +113,25 @@ def test_runner_logs_each_inline_result_with_the_iteration_it_evaluates(tmp_path
     assert result.final_eval_return == rows[-1]["eval_return"]
 
 
+def test_a_resume_mid_evaluation_logs_what_an_unbroken_run_logs(tmp_path):
+    config = _config(log_every=1, checkpoint_every=2)
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    ppo_jax.train_and_log(config, whole, quiet=True, tensorboard=False)
+    # Stopped at iteration 4: the evaluation of the iteration-3 snapshot is half done.
+    first = ppo_jax.train_and_log(config, parts, quiet=True, tensorboard=False,
+                                  max_iterations=4)
+    assert first.status == "interrupted"
+    ppo_jax.train_and_log(None, parts, resume=True, quiet=True, tensorboard=False)
+
+    def rows(out):
+        with open(os.path.join(out, "metrics.jsonl"), encoding="utf-8") as f:
+            return [{k: v for k, v in json.loads(line).items()
+                     if k not in ("sps", "wall_s", "compile_s")} for line in f]
+
+    assert rows(parts) == rows(whole)
+    assert sum("eval_return" in row for row in rows(whole)) == 4
+
+
 @pytest.mark.parametrize("changes, message", [
     (dict(eval_every=0), "eval_inline: needs eval_every > 0"),
 ])

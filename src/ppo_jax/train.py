@@ -371,7 +371,7 @@ def collect_fn(state: TrainState, config: PPOConfig, *, env: Env, networks: Netw
     passengers = None
     if evaluation is not None:
         evaluation = evaluate.start_inline(evaluation, config, env, state.iteration,
-                                  state.params.policy, state.obs_stats)
+                                           state.params.policy, state.obs_stats)
         passengers = evaluate.inline_passengers(evaluation, config, networks, env)
     env_state, batch, sums, riders = rollout(env, state.env_state, act, rollout_key,
                                              config.unroll_length, passengers)
