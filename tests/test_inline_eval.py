@@ -149,6 +149,13 @@ def test_inline_eval_refuses_an_interval_shorter_than_an_episode():
         ppo_jax.init(config, 0)
 
 
+def test_train_and_log_refuses_a_short_interval_before_writing(tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(ValueError, match="eval_every must be at least 3, got 2"):
+        ppo_jax.train_and_log(_config(eval_every=2), out, quiet=True)
+    assert not out.exists()
+
+
 def test_inline_eval_refuses_several_devices():
     config = _config()
     env = environments.make_env_from_config(config)

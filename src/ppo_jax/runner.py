@@ -44,10 +44,10 @@ import jax
 import numpy as np
 
 from ppo_jax import checkpoint as checkpoint_lib
-from ppo_jax import environments
+from ppo_jax import environments, sharding
 from ppo_jax import logging as log_lib
 from ppo_jax.config import PPOConfig
-from ppo_jax.evaluate import inline_delay, make_evaluator
+from ppo_jax.evaluate import check_inline, inline_delay, make_evaluator
 from ppo_jax.train import TrainState, init, make_update_step, update_step_fn
 
 CONFIG_FILE = "config.json"
@@ -296,7 +296,9 @@ def train_and_log(config: PPOConfig | None = None, out_dir: str | os.PathLike = 
         raise RunError("wandb_project: the Weights & Biases hook needs the wandb package "
                        "(pip install wandb)")
     config = _resolve_config(config, out_dir, resume)
-    environments.make_base_env(config.env, config.backend)  # unknown env: fail before writing
+    # Unknown env, or an inline evaluation that cannot run: fail before writing.
+    base_env = environments.make_base_env(config.env, config.backend)
+    check_inline(config, base_env, sharding.resolve_mesh(config))
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise RunError(f"out: {out_dir!r} is a file, not a folder")
 
