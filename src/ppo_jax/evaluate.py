@@ -155,7 +155,7 @@ def start_inline(evaluation: InlineEval, config: PPOConfig, env: Env, iteration:
 
 
 def inline_passengers(evaluation: InlineEval, config: PPOConfig, networks: Any,
-                      env: Env) -> tuple[State, ActFn]:
+                      env: Env) -> tuple[State, Callable[[jax.Array], jax.Array]]:
     """The `rollout` passengers of `evaluation`: its env slots and the snapshot's mode."""
     low, high = environments.action_range(env)
 

@@ -94,7 +94,8 @@ def rollout(env: Env, env_state: State, act: Callable[[jax.Array, jax.Array], Po
       passengers, their state after T steps and their `PassengerSteps` (else None).
     """
     step = jax.vmap(env.step)
-    num_envs = jax.tree.leaves(env_state)[0].shape[0]
+    num_envs = env_state.obs.shape[0]
+    ours, rest = slice(None, num_envs), slice(num_envs, None)  # training slots, passengers
     if passengers is not None:
         env_state = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), env_state,
                                  passengers[0])
@@ -105,13 +106,12 @@ def rollout(env: Env, env_state: State, act: Callable[[jax.Array, jax.Array], Po
 
     def one_step(carry, step_key):
         state = carry
-        out = act(state.obs[:num_envs], step_key)
+        out = act(state.obs[ours], step_key)
         action = out.action
         if passengers is not None:
-            action = jnp.concatenate([action, passengers[1](state.obs[num_envs:])])
+            action = jnp.concatenate([action, passengers[1](state.obs[rest])])
         next_state = step(state, action)
         info = next_state.info
-        ours = slice(None, num_envs)
         truncation = info["truncation"][ours]
         termination = next_state.done[ours] * (1.0 - truncation)
         transition = Transition(state.obs[ours], out.raw_action, out.log_prob,
@@ -121,7 +121,6 @@ def rollout(env: Env, env_state: State, act: Callable[[jax.Array, jax.Array], Po
         sums = EpisodeSums(jnp.sum(ended), jnp.sum(ended * info["ended_return"][ours]),
                            jnp.sum(ended * info["ended_length"][ours]),
                            jnp.sum(info["nan"][ours]))
-        rest = slice(num_envs, None)
         seen = PassengerSteps(next_state.done[rest], info["ended_return"][rest],
                               info["ended_length"][rest])
         return next_state, (transition, sums, seen)
@@ -130,6 +129,6 @@ def rollout(env: Env, env_state: State, act: Callable[[jax.Array, jax.Array], Po
     env_state, (transitions, sums, seen) = jax.lax.scan(one_step, env_state, keys)
     riders = None
     if passengers is not None:
-        riders = (jax.tree.map(lambda a: a[num_envs:], env_state), seen)
-        env_state = jax.tree.map(lambda a: a[:num_envs], env_state)
+        riders = (jax.tree.map(lambda a: a[rest], env_state), seen)
+        env_state = jax.tree.map(lambda a: a[ours], env_state)
     return env_state, transitions, jax.tree.map(jnp.sum, sums), riders
