@@ -132,12 +132,9 @@ def test_a_resume_mid_evaluation_logs_what_an_unbroken_run_logs(tmp_path):
     assert sum("eval_return" in row for row in rows(whole)) == 4
 
 
-@pytest.mark.parametrize("changes, message", [
-    (dict(eval_every=0), "eval_inline: needs eval_every > 0"),
-])
-def test_config_refuses_inline_eval_without_a_schedule(changes, message):
-    with pytest.raises(ValueError, match=message):
-        _config(**changes)
+def test_config_refuses_inline_eval_without_a_schedule():
+    with pytest.raises(ValueError, match="eval_inline: needs eval_every > 0"):
+        _config(eval_every=0)
 
 
 def test_inline_eval_refuses_an_interval_shorter_than_an_episode():
