@@ -112,13 +112,17 @@ def inline_delay(config: PPOConfig, env: Env) -> int:
     return -(-episode_length_of(config, env) // config.unroll_length)
 
 
-def check_inline(config: PPOConfig, env: Env, mesh: Any) -> None:
-    """ValueError, naming the field, where `config.eval_inline` cannot run as asked."""
+def check_inline(config: PPOConfig, env: Env | None, mesh: Any) -> None:
+    """ValueError, naming the field, where `config.eval_inline` cannot run as asked: on
+    `mesh` (several devices), or with `eval_every` shorter than `env`'s episodes (not
+    checked with `env=None`)."""
     if not config.eval_inline:
         return
     if mesh is not None:
         raise ValueError("eval_inline: runs on one device; set devices=1 or evaluate "
                          "separately (eval_inline=False)")
+    if env is None:
+        return
     delay = inline_delay(config, env)
     if config.eval_every < delay:
         raise ValueError(f"eval_every: an inline evaluation takes ceil(episode_length / "

@@ -121,8 +121,8 @@ def rollout(env: Env, env_state: State, act: Callable[[jax.Array, jax.Array], Po
         sums = EpisodeSums(jnp.sum(ended), jnp.sum(ended * info["ended_return"][ours]),
                            jnp.sum(ended * info["ended_length"][ours]),
                            jnp.sum(info["nan"][ours]))
-        seen = PassengerSteps(next_state.done[rest], info["ended_return"][rest],
-                              info["ended_length"][rest])
+        seen = None if passengers is None else PassengerSteps(
+            next_state.done[rest], info["ended_return"][rest], info["ended_length"][rest])
         return next_state, (transition, sums, seen)
 
     keys = jax.random.split(key, unroll_length)

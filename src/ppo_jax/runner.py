@@ -299,6 +299,7 @@ def train_and_log(config: PPOConfig | None = None, out_dir: str | os.PathLike = 
     # Unknown env, or an inline evaluation that cannot run: fail before writing.
     base_env = environments.make_base_env(config.env, config.backend)
     check_inline(config, base_env, sharding.resolve_mesh(config))
+    delay = inline_delay(config, base_env) if config.eval_inline else 0
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise RunError(f"out: {out_dir!r} is a file, not a folder")
 
@@ -314,16 +315,17 @@ def train_and_log(config: PPOConfig | None = None, out_dir: str | os.PathLike = 
             return _run(config, out_dir, checkpointer, stop, resume=resume,
                         start_time=start_time, quiet=quiet, tensorboard=tensorboard,
                         debug_nans=debug_nans, max_iterations=max_iterations,
-                        wandb_project=wandb_project)
+                        wandb_project=wandb_project, eval_delay=delay)
         finally:
             checkpointer.close()
 
 
 def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpointer,
          stop: list[str], *, resume: bool, start_time: float, quiet: bool, tensorboard: bool,
-         debug_nans: bool, max_iterations: int | None, wandb_project: str | None
-         ) -> RunResult:
-    """The body of `train_and_log`, once the folder and the checkpointer are in place."""
+         debug_nans: bool, max_iterations: int | None, wandb_project: str | None,
+         eval_delay: int) -> RunResult:
+    """The body of `train_and_log`, once the folder and the checkpointer are in place;
+    `eval_delay`: iterations from an inline evaluation's snapshot to its result."""
     update_step = make_update_step(config)
     if debug_nans:
         update_step = jax.jit(_without_nan_metrics(update_step))
@@ -388,8 +390,6 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
         # meanwhile (lower+compile fills the cache that `evaluator(...)` then hits).
         eval_compile = None if evaluator is None else BackgroundCompile(
             evaluator.lower, state.params, state.obs_stats, eval_stream)
-        delay = (inline_delay(config, environments.make_env_from_config(config))
-                 if config.eval_inline else 0)
         compiling = early_compile or BackgroundCompile(update_step.lower, state)
         compiled, compile_s = compiling.result()
         if debug_nans:  # through `jit`, which JAX checks (it does not check `compiled`)
@@ -468,11 +468,11 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
             stopping = bool(stop) or (max_iterations is not None
                                       and this_call >= max_iterations)
             # Separate: every eval_every iterations and at the end. Inline: the result of the
-            # snapshot `inline_delay` iterations back; at the end, a separate one.
+            # snapshot `eval_delay` iterations back; at the end, a separate one.
             separate_due = evaluator is not None and (at_end or (
                 not config.eval_inline and iteration % config.eval_every == 0))
-            inline_due = (config.eval_inline and not separate_due and iteration >= delay
-                          and (iteration - delay) % config.eval_every == 0)
+            inline_due = (config.eval_inline and not separate_due and iteration >= eval_delay
+                          and (iteration - eval_delay) % config.eval_every == 0)
             eval_due = separate_due or inline_due
             log_due = iteration % config.log_every == 0 or eval_due or at_end
             checkpoint_due = (at_end or stopping or (
@@ -482,7 +482,7 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
             # Under --debug-nans nothing waits, and nothing is evaluated before its check.
             defer = not (at_end or stopping or debug_nans)
             if inline_due:
-                returns, eval_of = state.evaluation.returns, iteration - delay
+                returns, eval_of = state.evaluation.returns, iteration - eval_delay
             else:
                 returns = evaluate(iteration, state) if separate_due and defer else None
                 eval_of = iteration

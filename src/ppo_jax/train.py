@@ -85,6 +85,7 @@ def _init_state(config: PPOConfig, key: jax.Array, hyper: Hyperparams | None = N
     params = networks.init(net_key, obs_dim)
     hyper = config.hyperparams() if hyper is None else hyper
     obs_stats = normalization.init((obs_dim,))
+    evaluate.check_inline(config, env, None)  # the device count: by the caller
     # Its own stream (folded in, not split off), so the runs' other streams are unchanged.
     evaluation = evaluate.init_inline(config, env,
                                       jax.random.fold_in(key, _INLINE_EVAL_STREAM),
@@ -145,8 +146,7 @@ def _initializer(config: PPOConfig, mesh: Mesh | None) -> Any:
     each of its many small ops on its own (brax/ant on mjx, 256 envs, 2-core CPU: 52.7 s
     eager against 17.6 s jitted for the first init).
     """
-    if config.eval_inline:
-        evaluate.check_inline(config, _env(config), mesh)
+    evaluate.check_inline(config, None, mesh)  # the interval: by _init_state, with its env
     if mesh is None:
         return jax.jit(functools.partial(_init_state, config))
     shardings = _state_shardings(config, mesh)
@@ -355,8 +355,8 @@ def collect_fn(state: TrainState, config: PPOConfig, *, env: Env, networks: Netw
     evaluation = state.evaluation
     if (evaluation is not None) != config.eval_inline or (
             evaluation is not None and evaluation.returns.shape != (config.eval_episodes,)):
-        held = "no" if evaluation is None else f"{evaluation.returns.shape[0]} slots of an"
-        raise ValueError(f"state: holds {held} inline evaluation but the config has "
+        slots = "no" if evaluation is None else f"{evaluation.returns.shape[0]} slots of an"
+        raise ValueError(f"state: holds {slots} inline evaluation but the config has "
                          f"eval_inline={config.eval_inline}, eval_episodes="
                          f"{config.eval_episodes}; build it with init() of this config")
     low, high = environments.action_range(env)
