@@ -556,12 +556,16 @@ class PreparedJob:
 
 def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
              deadline: float | None) -> list[Job]:
-    """Runs the jobs not cached yet, in order, each one's compile overlapping the run of the
-    one before; returns those left out by the time budget."""
+    """Runs the jobs not cached yet, in order, the next `--compile-ahead` jobs compiling
+    while one runs; returns those left out by the time budget.
+
+    One job compiling ahead is not enough: a random-policy job runs for seconds, far less
+    than the next task program takes to compile, so the GPU would wait on that compile.
+    """
     skipped: list[Job] = []
     queue = [job for job in jobs if not is_done(args, cache, job)]
 
-    def take(ahead_s: float) -> tuple[PreparedJob | None, float]:
+    def take(ahead_s: float) -> tuple[PreparedJob, float] | None:
         """The next job that fits the budget after `ahead_s` more seconds, compiling."""
         while queue:
             job = queue.pop(0)
@@ -578,11 +582,22 @@ def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
             note = f" (estimate on an H100: {estimate:.0f} s)" if estimate else ""
             print(f"[{job}] compiling{note} ...", flush=True)
             return PreparedJob(args, job), estimate
-        return None, 0.0
+        return None
 
-    current, estimate = take(0.0)
-    while current is not None:
-        following, following_estimate = take(estimate)  # compiles while `current` runs
+    pending: list[tuple[PreparedJob, float]] = []  # compiling or compiled, in run order
+
+    def fill(running_s: float) -> None:
+        """Tops up `pending` behind a running job estimated at `running_s` seconds."""
+        while len(pending) < 1 + args.compile_ahead:
+            taken = take(running_s + sum(estimate for _, estimate in pending))
+            if taken is None:
+                return
+            pending.append(taken)
+
+    fill(0.0)
+    while pending:
+        current, estimate = pending.pop(0)
+        fill(estimate)  # the jobs after `current` compile while it runs
         parts = current.run()
         for name, part in parts.items():
             cache.save(name, part)
@@ -591,7 +606,6 @@ def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
                   f"{data['sps'] / 1e3:.0f}k env steps/s" if "sps" in data
                   else f"score {data['score']:.1f}")
         print(f"[{current.job}] done: {timing}", flush=True)
-        current, estimate = following, following_estimate
     return skipped
 
 
@@ -1230,6 +1244,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "lanes (by default a task's algorithms share one program's rollouts)")
     parser.add_argument("--time-budget", type=float, help="seconds: start no task program "
                         "whose estimate would end past it (rerun to continue)")
+    parser.add_argument("--compile-ahead", type=int, default=2,
+                        help="jobs that compile (in threads) while one runs (default 2)")
     parser.add_argument("--dry-run", action="store_true",
                         help="print the plan and the GPU time estimate, run nothing")
     parser.add_argument("--workers", type=int, default=1, help="run the jobs in this many "
@@ -1296,6 +1312,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                      f"and --minibatch-size {args.minibatch_size}")
     if args.gpus is not None and args.gpus <= 0:
         parser.error("--gpus: must be positive")
+    if args.compile_ahead < 0:
+        parser.error(f"--compile-ahead: must be 0 or more, got {args.compile_ahead}")
     for name in ("seeds", "steps", "num_envs", "random_episodes", "last_episodes",
                  "curve_points"):
         if getattr(args, name) <= 0:

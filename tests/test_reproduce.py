@@ -386,15 +386,16 @@ def test_toy_table1_files(toy_out):
     assert len(curves["pendulum"]["curves"]["clip_0.2"]) == 2
 
 
-def test_toy_jobs_fuse_the_comparison_and_compile_while_the_previous_job_runs(toy_out):
+def test_toy_jobs_fuse_the_comparison_and_compile_two_ahead(toy_out):
     raw = {path.stem: json.loads(path.read_text()) for path in (toy_out / "raw").glob("*")}
     table1, a2c = raw["table1__pendulum"], raw["compare__pendulum__a2c"]
     assert table1["program"] == a2c["program"] == "table1:pendulum:vanilla_pg+a2c"
     assert table1["started_at"] == a2c["started_at"] and table1["run_s"] == a2c["run_s"]
-    # Jobs in plan order: each one's compile began before the one before it ended.
+    # Jobs in plan order: with --compile-ahead 2 (the default), each one's compile began
+    # before the job two places before it ended.
     order = ["table1__pendulum", "random__pendulum", "table1__point_reach",
              "random__point_reach"]
-    for before, after in zip(order, order[1:], strict=False):
+    for before, after in zip(order, order[2:], strict=False):
         assert raw[after]["started_at"] < raw[before]["ended_at"], (before, after)
 
 
@@ -483,6 +484,13 @@ def test_bad_per_task_options_exit_2_naming_them(argv, message, tmp_path, capsys
         repro.main([*argv, "--dry-run", "--out", str(tmp_path / "out")])
     assert exit_info.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_negative_compile_ahead_exits_2_naming_it(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        repro.main(["--compile-ahead", "-1", "--dry-run", "--out", str(tmp_path / "out")])
+    assert exit_info.value.code == 2
+    assert "--compile-ahead: must be 0 or more, got -1" in capsys.readouterr().err
 
 
 def test_figure3_leaves_spare_panels_empty(tmp_path):
