@@ -1343,6 +1343,12 @@ def print_estimate(args: argparse.Namespace, jobs: list[Job]) -> float:
         print(f"{str(job):<56} {make_spec(args, job.task).backend or 'own':<12} {lanes:>5} "
               f"{_fmt(seconds, 0):>8}")
     print(f"{'total on one GPU':<75} {total:>8.0f}  (~{total / 60:.1f} min)")
+    if args.compile_ahead and len(jobs) > 1:
+        # Every compile but the first overlaps the job running before it.
+        hidden = sum(EST_RANDOM_COMPILE_S if job.kind == "random" else EST_COMPILE_S
+                     for job in jobs[1:] if estimate_seconds(args, job) is not None)
+        print(f"{'  of which compiles hidden behind earlier jobs (--compile-ahead)':<75} "
+              f"{hidden:>8.0f}  (~{(total - hidden) / 60:.1f} min left)")
     if args.workers > 1:
         queues = assign_workers(args, jobs, args.workers)
         longest = max(sum(estimate_seconds(args, j) or 10.0 for j in q) for q in queues)

@@ -270,6 +270,9 @@ def test_dry_run_prints_an_estimate(capsys, tmp_path):
     assert repro.main(["--dry-run", "--no-fuse", "--out", str(tmp_path / "out")]) == 0
     out = capsys.readouterr().out
     assert "table1:brax/hopper " in out and "compare:brax/hopper:a2c " in out
+    assert "compiles hidden behind earlier jobs" in out
+    assert repro.main(["--dry-run", "--compile-ahead", "0", "--out", str(tmp_path / "out")]) == 0
+    assert "compiles hidden" not in capsys.readouterr().out
 
 
 def test_finished_table1_leaves_one_comparison_program_per_task(tmp_path):
