@@ -586,18 +586,20 @@ def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
 
     pending: list[tuple[PreparedJob, float]] = []  # compiling or compiled, in run order
 
-    def fill(running_s: float) -> None:
-        """Tops up `pending` behind a running job estimated at `running_s` seconds."""
-        while len(pending) < 1 + args.compile_ahead:
+    def fill(size: int, running_s: float) -> None:
+        """Tops `pending` up to `size` jobs, behind a running job of `running_s` seconds."""
+        while len(pending) < size:
             taken = take(running_s + sum(estimate for _, estimate in pending))
             if taken is None:
                 return
             pending.append(taken)
 
-    fill(0.0)
-    while pending:
+    while True:
+        fill(1, 0.0)  # nothing compiled ahead (--compile-ahead 0): the next job, now
+        if not pending:
+            break
         current, estimate = pending.pop(0)
-        fill(estimate)  # the jobs after `current` compile while it runs
+        fill(args.compile_ahead, estimate)  # these compile while `current` runs
         parts = current.run()
         for name, part in parts.items():
             cache.save(name, part)

@@ -489,6 +489,37 @@ def test_bad_per_task_options_exit_2_naming_them(argv, message, tmp_path, capsys
     assert message in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("ahead", [0, 1, 2])
+def test_run_jobs_compiles_the_next_jobs_while_one_runs(ahead, monkeypatch):
+    events = []
+
+    class FakeJob:  # a PreparedJob that logs when it starts compiling and when it runs
+        def __init__(self, args, job):
+            self.job = job
+            events.append(("compile", job.task))
+
+        def run(self):
+            events.append(("run", self.job.task))
+            return {self.job.cache_name: {"score": 0.0}}
+
+    class FakeCache:
+        def save(self, name, data):
+            pass
+
+    monkeypatch.setattr(repro, "PreparedJob", FakeJob)
+    monkeypatch.setattr(repro, "is_done", lambda args, cache, job: False)
+    monkeypatch.setattr(repro, "estimate_seconds", lambda args, job: None)
+    args = repro.parse_args(["--compile-ahead", str(ahead)])
+    jobs = [repro.Job("random", task) for task in "abcde"]
+    assert repro.run_jobs(args, FakeCache(), jobs, None) == []
+    for index, task in enumerate("abcde"):
+        # Job i starts compiling once job i - ahead - 1 has run, before job i - ahead runs.
+        compiled = events.index(("compile", task))
+        runs_before = sum(kind == "run" for kind, _ in events[:compiled])
+        assert runs_before == max(0, index - ahead), (ahead, events)
+    assert [t for kind, t in events if kind == "run"] == list("abcde")
+
+
 def test_negative_compile_ahead_exits_2_naming_it(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         repro.main(["--compile-ahead", "-1", "--dry-run", "--out", str(tmp_path / "out")])
