@@ -24,8 +24,10 @@ Each (row, trainer) pair runs in its own worker process, so "launch to first ite
 includes interpreter start, imports and compilation, and one failing or slow measurement
 cannot take the others down. Every worker has a time budget; the whole run has a deadline.
 Results go to `--out` (benchmarks/ by default) and to $OUT when that is set. Rows this run
-does not measure (other `--rows`, or a row whose workers measured nothing) keep their earlier
-results there, each with its own date and card; `--no-merge` writes this run's rows alone.
+does not measure (other `--rows`, or a row whose workers measured fewer of the raw, ours and
+Brax rates than its earlier row has) keep their earlier results there, each with its own
+date and card, a partial re-run riding along as `partial_rerun`; `--no-merge` writes this
+run's rows alone.
 The GPU table refuses to run where JAX has no GPU (`--tiny` is the CPU version).
 """
 
@@ -682,13 +684,15 @@ def run_parent(args: argparse.Namespace, rows: list[Row]) -> int:
         for d in out_dirs:
             write_results(merge_rows(results, earlier), d, tiny=args.tiny)
     log.close()
+    merged_rows = merge_rows(results, earlier) if args.merge else results
     for d in out_dirs:
-        write_results(merge_rows(results, earlier), d, tiny=args.tiny)
+        write_results(merged_rows, d, tiny=args.tiny)
     print(summary_table(results), flush=True)
     for row in results:
-        if not measured_anything(row) and args.merge:
-            print(f"benchmark: {row['env']}/{row['backend']} measured nothing "
-                  f"({'; '.join(row['errors'])}); an earlier row of it, if any, is kept",
+        if args.merge and row not in merged_rows:
+            print(f"benchmark: {row['env']}/{row['backend']} measured less than its earlier "
+                  f"row ({'; '.join(row['errors'])}); the earlier row is kept"
+                  + (", with this run as its partial_rerun" if measured_anything(row) else ""),
                   flush=True)
     return 0
 
@@ -783,6 +787,14 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
                          " against the target 0.5")
         if r.get("errors"):
             notes.append("errors: " + "; ".join(r["errors"]))
+        if r.get("partial_rerun"):
+            rerun = r["partial_rerun"]
+            notes.append(f"a later run ({rerun.get('device')}, {rerun.get('date')}) measured "
+                         "only " + ", ".join(f"{k} {rerun[k]:,.0f}"
+                                             for k in _FIGURES if k in _measured(rerun))
+                         + " (errors: " + "; ".join(rerun.get("errors") or ["none"])
+                         + "), so this row is kept; that run is its `partial_rerun` in "
+                         "results.json")
         if notes:
             lines.append(f"- {r['env']}/{r['backend']}/{r['num_envs']}: " + "; ".join(notes))
     # Sections written by hand below the table (from the first "## " heading on) are kept.
@@ -796,17 +808,35 @@ def _row_key(row: dict[str, Any]) -> tuple[str, str, int]:
     return row["env"], row["backend"], row["num_envs"]
 
 
+_FIGURES = ("raw_sps", "ours_sps", "brax_sps")
+
+
+def _measured(row: dict[str, Any]) -> set[str]:
+    return {k for k in _FIGURES if isinstance(row.get(k), (int, float))}
+
+
 def measured_anything(row: dict[str, Any]) -> bool:
-    return any(isinstance(row.get(k), (int, float)) for k in ("raw_sps", "ours_sps", "brax_sps"))
+    return bool(_measured(row))
 
 
 def merge_rows(new: list[dict[str, Any]], old: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """`new` with the rows of `old` that it does not re-measure (same env, backend and
-    num_envs) appended, in `old`'s order; each keeps its own date and card. A new row that
-    measured nothing (its workers failed or ran out of time) leaves the old row in place."""
+    num_envs) appended, in `old`'s order; each keeps its own date and card.
+
+    A new row replaces the old one only if it measured every figure (raw, ours, Brax SPS)
+    the old one has. One that measured less (its workers failed or ran out of time) leaves
+    the old row in place, and rides in it as `partial_rerun` when it measured anything, so
+    neither run's figures are lost."""
     earlier = {_row_key(r): r for r in old}
-    merged = [r if measured_anything(r) or _row_key(r) not in earlier else earlier[_row_key(r)]
-              for r in new]
+    merged = []
+    for row in new:
+        before = earlier.get(_row_key(row))
+        if before is None or _measured(row) >= _measured(before):
+            merged.append(row)
+        elif measured_anything(row):
+            merged.append({**before, "partial_rerun": row})
+        else:
+            merged.append(before)
     seen = {_row_key(r) for r in new}
     return merged + [r for r in old if _row_key(r) not in seen]
 

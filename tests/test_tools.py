@@ -278,8 +278,24 @@ def test_benchmark_merge_keeps_the_old_row_where_the_new_one_measured_nothing():
               "errors": ["skipped: out of time budget"]}
     assert benchmark.merge_rows([failed], old) == old
     assert benchmark.merge_rows([failed], []) == [failed]  # no earlier row: the failure shows
+    # A re-run that measured only some figures leaves the fuller old row, carrying the re-run.
     raw_only = {**failed, "raw_sps": 5.0}
-    assert benchmark.merge_rows([raw_only], old) == [raw_only]
+    assert benchmark.merge_rows([raw_only], old) == [{**old[0], "partial_rerun": raw_only}]
+    both = {**raw_only, "ours_sps": 2.0}
+    assert benchmark.merge_rows([both], old) == [both]  # measured all the old row had
+    assert benchmark.merge_rows([old[0]], [raw_only]) == [{**raw_only, "partial_rerun": old[0]}]
+
+
+def test_benchmark_notes_a_partial_rerun(tmp_path):
+    benchmark = _script("benchmark")
+    old = {"env": "humanoid", "backend": "mjx", "num_envs": 8, "ours_sps": 1.0,
+           "brax_sps": 2.0, "date": "old", "device": "cpu", "versions": {"jax": "x"}}
+    rerun = {"env": "humanoid", "backend": "mjx", "num_envs": 8, "ours_sps": 3.0,
+             "date": "new", "device": "gpu", "errors": ["brax worker timed out after 56 s"]}
+    benchmark.write_results(benchmark.merge_rows([rerun], [old]), tmp_path, tiny=False)
+    text = (tmp_path / "RESULTS.md").read_text()
+    assert "a later run (gpu, new) measured only ours_sps 3 (errors: brax worker timed out" \
+        in text, text
 
 
 @pytest.mark.parametrize("argv, message", [
