@@ -271,7 +271,7 @@ def test_benchmark_merge_keeps_unmeasured_rows_and_the_hand_written_sections(tmp
     assert json.loads((tmp_path / "results.json").read_text()) == merged
 
 
-def test_benchmark_merge_keeps_the_old_row_where_the_new_one_measured_nothing():
+def test_benchmark_merge_keeps_the_old_row_where_the_new_one_measured_less():
     benchmark = _script("benchmark")
     old = [{"env": "ant", "backend": "mjx", "num_envs": 8, "ours_sps": 1.0, "date": "old"}]
     failed = {"env": "ant", "backend": "mjx", "num_envs": 8, "date": "new",
