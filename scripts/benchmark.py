@@ -684,12 +684,12 @@ def run_parent(args: argparse.Namespace, rows: list[Row]) -> int:
         for d in out_dirs:
             write_results(merge_rows(results, earlier), d, tiny=args.tiny)
     log.close()
-    merged_rows = merge_rows(results, earlier) if args.merge else results
+    merged_rows = merge_rows(results, earlier)  # `earlier` is [] under --no-merge
     for d in out_dirs:
         write_results(merged_rows, d, tiny=args.tiny)
     print(summary_table(results), flush=True)
     for row in results:
-        if args.merge and row not in merged_rows:
+        if row not in merged_rows:
             print(f"benchmark: {row['env']}/{row['backend']} measured less than its earlier "
                   f"row ({'; '.join(row['errors'])}); the earlier row is kept"
                   + (", with this run as its partial_rerun" if measured_anything(row) else ""),

@@ -1337,9 +1337,12 @@ def print_estimate(args: argparse.Namespace, jobs: list[Job]) -> float:
     """Prints each job's estimated GPU seconds (and the per-worker plan); returns the total."""
     print(f"{'job':<56} {'backend':<12} {'lanes':>5} {'est. s':>8}")
     total = 0.0
+    estimated = []  # the jobs with an estimate
     for job in jobs:
         seconds = estimate_seconds(args, job)
         total += seconds or 0.0
+        if seconds is not None:
+            estimated.append(job)
         lanes = sum({"table1": len(args.settings) * args.seeds, "random": args.random_episodes
                      }.get(part.kind, args.seeds) for part in job.parts)
         print(f"{str(job):<56} {make_spec(args, job.task).backend or 'own':<12} {lanes:>5} "
@@ -1348,7 +1351,7 @@ def print_estimate(args: argparse.Namespace, jobs: list[Job]) -> float:
     if args.compile_ahead and len(jobs) > 1:
         # Every compile but the first overlaps the job running before it.
         hidden = sum(EST_RANDOM_COMPILE_S if job.kind == "random" else EST_COMPILE_S
-                     for job in jobs[1:] if estimate_seconds(args, job) is not None)
+                     for job in estimated if job is not jobs[0])
         print(f"{'  of which compiles hidden behind earlier jobs (--compile-ahead)':<75} "
               f"{hidden:>8.0f}  (~{(total - hidden) / 60:.1f} min left)")
     if args.workers > 1:
