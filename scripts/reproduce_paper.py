@@ -490,16 +490,16 @@ def estimate_seconds(args: argparse.Namespace, job: Job) -> float | None:
 
 
 class PreparedJob:
-    """A job whose program builds and compiles in a thread from now on (`BackgroundCompile`),
-    so that it can overlap the job before it; `run()` waits for the compile, runs the
-    program and returns the job's parts' results, by cache name."""
+    """A job whose program builds and compiles in a thread (`BackgroundCompile`), so that it
+    can overlap the jobs before it; with `after` (the job prepared before it), the compile
+    begins once that one's has ended. `run()` waits for the compile, runs the program and
+    returns the job's parts' results, by cache name."""
 
     RANDOM_KEY = 12345
 
-    def __init__(self, args: argparse.Namespace, job: Job):
+    def __init__(self, args: argparse.Namespace, job: Job, after: PreparedJob | None = None):
         self.args, self.job = args, job
         self.spec = make_spec(args, job.task)
-        self.started_at = time.time()
         self.groups: list[Group] = []
         self.names: list[list[str]] = []
         if job.kind != "random":
@@ -513,7 +513,8 @@ class PreparedJob:
                 self.groups.append(Group(task_config(self.spec, **ALGORITHMS[algorithm]),
                                          seed_keys))
                 self.names.append([algorithm])
-        self.compiling = runner.BackgroundCompile(self._lower)
+        self.compiling = runner.BackgroundCompile(
+            self._lower, after=None if after is None else after.compiling)
 
     def _lower(self) -> Any:
         if self.job.kind == "random":
@@ -545,7 +546,7 @@ class PreparedJob:
         # The job's own work; started_at is when its compile began, which may overlap the
         # job before it (elapsed_seconds counts overlaps once).
         shared = {"wall_s": compile_s + time.perf_counter() - start,
-                  "started_at": self.started_at, "ended_at": time.time(),
+                  "started_at": self.compiling.began_at, "ended_at": time.time(),
                   "device": device_name()}
         if len(self.job.parts) > 1:
             shared["program"] = str(self.job)  # the parts' times are the whole program's
@@ -556,14 +557,19 @@ class PreparedJob:
 
 def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
              deadline: float | None) -> list[Job]:
-    """Runs the jobs not cached yet, in order, the next `--compile-ahead` jobs compiling
+    """Runs the jobs not cached yet, in order, the next `--compile-ahead` jobs prepared
     while one runs; returns those left out by the time budget.
 
     One job compiling ahead is not enough: a random-policy job runs for seconds, far less
     than the next task program takes to compile, so the GPU would wait on that compile.
+    The prepared jobs compile one at a time, in run order, so that the next one to run is
+    ready first: in the whole Table 1 on an H100 (results/gpu_log_2026-12-13_h100_table1_
+    rollout.txt), three compiles side by side at the start each took 65 s, where the same
+    programs had compiled in 29-30 s each one at a time.
     """
     skipped: list[Job] = []
     queue = [job for job in jobs if not is_done(args, cache, job)]
+    last: list[PreparedJob] = []  # the job prepared last: the next one compiles after it
 
     def take(ahead_s: float) -> tuple[PreparedJob, float] | None:
         """The next job that fits the budget after `ahead_s` more seconds, compiling."""
@@ -580,8 +586,11 @@ def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
             if not _claim(args, job):
                 continue  # another worker has it
             note = f" (estimate on an H100: {estimate:.0f} s)" if estimate else ""
-            print(f"[{job}] compiling{note} ...", flush=True)
-            return PreparedJob(args, job), estimate
+            after = last[0] if last else None
+            queued = f" after {after.job}'s" if after and not after.compiling.done() else ""
+            print(f"[{job}] compiling{queued}{note} ...", flush=True)
+            last[:] = [PreparedJob(args, job, after=after)]
+            return last[0], estimate
         return None
 
     pending: list[tuple[PreparedJob, float]] = []  # compiling or compiled, in run order
@@ -1247,7 +1256,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--time-budget", type=float, help="seconds: start no task program "
                         "whose estimate would end past it (rerun to continue)")
     parser.add_argument("--compile-ahead", type=int, default=2,
-                        help="jobs that compile (in threads) while one runs (default 2)")
+                        help="jobs prepared while one runs; they compile in a thread one "
+                        "at a time, in run order (default 2)")
     parser.add_argument("--dry-run", action="store_true",
                         help="print the plan and the GPU time estimate, run nothing")
     parser.add_argument("--workers", type=int, default=1, help="run the jobs in this many "

@@ -9,6 +9,9 @@ import pathlib
 import shutil
 import subprocess
 import sys
+import threading
+import time
+import types
 
 import jax
 import jax.numpy as jnp
@@ -16,6 +19,7 @@ import numpy as np
 import pytest
 
 import ppo_jax
+from ppo_jax import runner
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "reproduce_paper.py"
@@ -389,17 +393,19 @@ def test_toy_table1_files(toy_out):
     assert len(curves["pendulum"]["curves"]["clip_0.2"]) == 2
 
 
-def test_toy_jobs_fuse_the_comparison_and_compile_two_ahead(toy_out):
+def test_toy_jobs_fuse_the_comparison_and_compile_in_order_ahead(toy_out):
     raw = {path.stem: json.loads(path.read_text()) for path in (toy_out / "raw").glob("*")}
     table1, a2c = raw["table1__pendulum"], raw["compare__pendulum__a2c"]
     assert table1["program"] == a2c["program"] == "table1:pendulum:vanilla_pg+a2c"
     assert table1["started_at"] == a2c["started_at"] and table1["run_s"] == a2c["run_s"]
-    # Jobs in plan order: with --compile-ahead 2 (the default), each one's compile began
-    # before the job two places before it ended.
+    # Jobs in plan order, compiled one at a time: each one's compile began once the one
+    # before had compiled, and (with --compile-ahead 2, the default) before that one ran.
     order = ["table1__pendulum", "random__pendulum", "table1__point_reach",
              "random__point_reach"]
-    for before, after in zip(order, order[2:], strict=False):
-        assert raw[after]["started_at"] < raw[before]["ended_at"], (before, after)
+    for before, after in zip(order, order[1:], strict=False):
+        began, earlier = raw[after]["started_at"], raw[before]
+        assert began >= earlier["started_at"] + earlier["compile_s"], (before, after)
+        assert began <= earlier["ended_at"] - earlier["run_s"], (before, after)
 
 
 def test_toy_compare_files(toy_out):
@@ -491,12 +497,14 @@ def test_bad_per_task_options_exit_2_naming_them(argv, message, tmp_path, capsys
 
 @pytest.mark.parametrize("ahead", [0, 1, 2])
 def test_run_jobs_compiles_the_next_jobs_while_one_runs(ahead, monkeypatch):
-    events = []
+    events, prepared = [], []
 
     class FakeJob:  # a PreparedJob that logs when it starts compiling and when it runs
-        def __init__(self, args, job):
-            self.job = job
+        def __init__(self, args, job, after=None):
+            self.job, self.after = job, after
+            self.compiling = types.SimpleNamespace(done=lambda: False)
             events.append(("compile", job.task))
+            prepared.append(self)
 
         def run(self):
             events.append(("run", self.job.task))
@@ -518,6 +526,33 @@ def test_run_jobs_compiles_the_next_jobs_while_one_runs(ahead, monkeypatch):
         runs_before = sum(kind == "run" for kind, _ in events[:compiled])
         assert runs_before == max(0, index - ahead), (ahead, events)
     assert [t for kind, t in events if kind == "run"] == list("abcde")
+    # One compile at a time, in run order: each job's compile waits for the one before.
+    assert [job.after for job in prepared] == [None, *prepared[:-1]]
+
+
+def test_chained_background_compiles_run_one_at_a_time_in_order():
+    log, lock = [], threading.Lock()
+
+    def lower(name, seconds):
+        with lock:
+            log.append(("begin", name))
+        time.sleep(seconds)
+        if name == "b":
+            raise ValueError("b failed")  # the next one still waits for it, then runs
+        with lock:
+            log.append(("end", name))
+        return types.SimpleNamespace(compile=lambda: name)
+
+    first = runner.BackgroundCompile(lower, "a", 0.3)
+    second = runner.BackgroundCompile(lower, "b", 0.2, after=first)
+    third = runner.BackgroundCompile(lower, "c", 0.0, after=second)
+    assert third.result()[0] == "c" and first.result()[0] == "a"
+    with pytest.raises(ValueError, match="b failed"):
+        second.result()
+    assert log == [("begin", "a"), ("end", "a"), ("begin", "b"), ("begin", "c"), ("end", "c")]
+    assert first.began_at < second.began_at < third.began_at
+    # The seconds count the compile alone, not the wait behind the one before.
+    assert third.result()[1] < 0.15 and second.done() and third.done()
 
 
 def test_negative_compile_ahead_exits_2_naming_it(tmp_path, capsys):

@@ -604,13 +604,23 @@ class BackgroundCompile:
     `result()` gives `(compiled, seconds the compile took)` and re-raises the thread's
     error. The thread is not a daemon: a process that never asks still waits for it at
     exit rather than tearing down a compile in progress.
+
+    With `after` (another `BackgroundCompile`), the compile begins only once that one has
+    ended, however it ended: a chain of them compiles one at a time, in order. Compiles
+    that run side by side share the host (Python tracing holds the GIL) and, on a GPU, the
+    autotuner's timings, so each of them finishes later than it would alone. `began_at` is
+    the `time.time()` at which the compile began (None until then); the seconds exclude
+    the wait.
     """
 
-    def __init__(self, lower: Any, *args: Any):
+    def __init__(self, lower: Any, *args: Any, after: BackgroundCompile | None = None):
         self._outcome: tuple[Any, float] | BaseException | None = None
+        self.began_at: float | None = None
 
         def work() -> None:
-            start = time.time()
+            if after is not None:
+                after._thread.join()
+            start = self.began_at = time.time()
             try:
                 self._outcome = (lower(*args).compile(), time.time() - start)
             except BaseException as error:  # handed to the caller of result()
@@ -618,6 +628,10 @@ class BackgroundCompile:
 
         self._thread = threading.Thread(target=work, name="ppo-jax-compile")
         self._thread.start()
+
+    def done(self) -> bool:
+        """Whether the compile has ended (result() would not wait)."""
+        return not self._thread.is_alive()
 
     def result(self) -> tuple[Any, float]:
         self._thread.join()
