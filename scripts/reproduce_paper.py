@@ -587,8 +587,9 @@ def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
                 continue  # another worker has it
             note = f" (estimate on an H100: {estimate:.0f} s)" if estimate else ""
             after = last[0] if last else None
-            queued = f" after {after.job}'s" if after and not after.compiling.done() else ""
-            print(f"[{job}] compiling{queued}{note} ...", flush=True)
+            waits = after is not None and not after.compiling.done()
+            print(f"[{job}] " + (f"compiles after [{after.job}]" if waits else "compiling")
+                  + f"{note} ...", flush=True)
             last[:] = [PreparedJob(args, job, after=after)]
             return last[0], estimate
         return None

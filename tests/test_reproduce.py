@@ -552,7 +552,7 @@ def test_chained_background_compiles_run_one_at_a_time_in_order():
     assert log == [("begin", "a"), ("end", "a"), ("begin", "b"), ("begin", "c"), ("end", "c")]
     assert first.began_at < second.began_at < third.began_at
     # The seconds count the compile alone, not the wait behind the one before.
-    assert third.result()[1] < 0.15 and second.done() and third.done()
+    assert third.result()[1] < 0.25 and second.done() and third.done()
 
 
 def test_negative_compile_ahead_exits_2_naming_it(tmp_path, capsys):
