@@ -1,13 +1,21 @@
 #!/usr/bin/env python3
-"""What each auto-reset mode costs in Table 1's programs: one iteration of the paper's shape.
+"""What each auto-reset mode costs in Table 1's programs, and where an iteration's time goes.
 
 For each task, the "paper_brax" preset (64 actors x 32 steps, 32 minibatches, 10 epochs)
 runs as `--lanes` vmapped runs, as `reproduce_paper.py` runs a task's settings and seeds,
-once per reset mode (PPOConfig.reset). Per mode it times the rollout alone (`collect_fn`)
-and the whole iteration (rollout and SGD), calling the modes in turn so that drifts in
-clock or load hit all alike; the figures are medians. `random` computes an env.reset for
-every env at every step (a fresh start for each episode); `rollout` one per env slot per
-iteration; `cached` none.
+once per reset mode (PPOConfig.reset; `--modes` picks some). Per mode it times three
+programs, calling them in turn so that drifts in clock or load hit all alike; the figures
+are medians:
+
+- `env`: the rollout's T steps with uniform random actions instead of the policy (the env
+  step, our wrappers and resets, and the batch the rollout stores);
+- `rollout`: the acting half of an iteration (`collect_fn`: the same with the policy);
+- `iteration`: the whole iteration (rollout, GAE and the SGD epochs).
+
+So `rollout - env` is what the policy adds to acting and `iteration - rollout` the learning
+half; each share is also given per 1M-step run. `random` computes an env.reset for every env
+at every step (a fresh start for each episode); `rollout` one per env slot per iteration;
+`cached` none.
 
     python scripts/bench_reset.py --lanes 4 --out benchmarks/reset_cpu.json      # CPU
     python scripts/bench_reset.py --out benchmarks/reset_gpu.json                 # GPU: 33 lanes
@@ -22,9 +30,10 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 
 import ppo_jax
-from ppo_jax import environments, train
+from ppo_jax import environments, rollout, train
 from ppo_jax.config import RESETS
 from ppo_jax.logging import write_json
 
@@ -32,22 +41,40 @@ DEFAULT_TASKS = ("brax/inverted_double_pendulum?backend=mjx",
                  "brax/inverted_pendulum?backend=mjx", "brax/hopper?backend=generalized")
 
 
+PARTS = ("env", "rollout", "iteration")
+
+
 def _programs(config: ppo_jax.PPOConfig, lanes: int):
-    """The vmapped start states, rollout and whole iteration of `lanes` runs of `config`."""
+    """The vmapped start states and the `PARTS` programs of `lanes` runs of `config`."""
     env = train._env(config)
     networks = train.make_networks(config, env.action_size)
     keys = jax.random.split(jax.random.PRNGKey(0), lanes)
     states = jax.jit(jax.vmap(lambda key: ppo_jax.init(config, key)))(keys)
+    low, high = environments.action_range(env)
+
+    def random_actions(obs, key):
+        action = jax.random.uniform(key, (obs.shape[0], env.action_size), minval=low,
+                                    maxval=high)
+        return rollout.PolicyOutput(action, action, jnp.zeros(obs.shape[0]))
+
+    def act_randomly(state):  # the rollout of collect_fn, with random actions
+        key, rollout_key = jax.random.split(state.key)
+        env_state = rollout.rollout(env, state.env_state, random_actions, rollout_key,
+                                    config.unroll_length)[0]
+        return state.replace(env_state=env_state, key=key)
+
+    acting = jax.jit(jax.vmap(act_randomly))
     collect = jax.jit(jax.vmap(functools.partial(train.collect_fn, config=config, env=env,
                                                  networks=networks)))
     step = jax.jit(jax.vmap(functools.partial(train.update_step_fn, config=config, env=env,
                                               networks=networks)))
-    return states, {"rollout": lambda s: collect(s)[0], "iteration": lambda s: step(s)[0]}
+    return states, {"env": acting, "rollout": lambda s: collect(s)[0],
+                    "iteration": lambda s: step(s)[0]}
 
 
-def bench_task(task: str, lanes: int, calls: int) -> dict:
+def bench_task(task: str, lanes: int, calls: int, modes: tuple[str, ...] = RESETS) -> dict:
     programs = {}
-    for mode in RESETS:
+    for mode in modes:
         config = ppo_jax.make_config("paper_brax", env=task, reset=mode)
         states, fns = _programs(config, lanes)
         for part, fn in fns.items():
@@ -64,16 +91,25 @@ def bench_task(task: str, lanes: int, calls: int) -> dict:
     medians = {f"{mode} {part}": statistics.median(times[mode, part])
                for mode, part in programs}
     iterations = -(-config.total_steps // config.batch_size)
-    return {
+    row = {
         "task": task, "lanes": lanes, "num_envs": config.num_envs,
         "unroll_length": config.unroll_length, "calls": calls,
-        "median_seconds": medians,
-        "random_over_rollout": {part: medians[f"random {part}"] / medians[f"rollout {part}"]
-                                for part in ("rollout", "iteration")},
-        "run_seconds_saved_by_rollout": (medians["random iteration"]
-                                         - medians["rollout iteration"]) * iterations,
-        "iterations_per_run": iterations,
+        "median_seconds": medians, "iterations_per_run": iterations,
+        # Where a 1M-step run's time goes, per mode: acting with random actions, what the
+        # policy adds to acting, and the learning half (GAE and SGD).
+        "run_seconds": {mode: {
+            "env": medians[f"{mode} env"] * iterations,
+            "policy": (medians[f"{mode} rollout"] - medians[f"{mode} env"]) * iterations,
+            "learn": (medians[f"{mode} iteration"] - medians[f"{mode} rollout"]) * iterations,
+            "iteration": medians[f"{mode} iteration"] * iterations} for mode in modes},
     }
+    if {"random", "rollout"} <= set(modes):
+        row["random_over_rollout"] = {part: medians[f"random {part}"]
+                                      / medians[f"rollout {part}"]
+                                      for part in ("rollout", "iteration")}
+        row["run_seconds_saved_by_rollout"] = (medians["random iteration"]
+                                               - medians["rollout iteration"]) * iterations
+    return row
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -83,11 +119,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lanes", type=int, default=33,
                         help="vmapped runs (Table 1: 11 settings x 3 seeds = 33)")
     parser.add_argument("--calls", type=int, default=10, help="timed calls per variant")
+    parser.add_argument("--modes", default=",".join(RESETS),
+                        help="comma-separated reset modes (default: %(default)s)")
     parser.add_argument("--out", default="benchmarks/reset.json")
     args = parser.parse_args(argv)
     for flag, value in (("--lanes", args.lanes), ("--calls", args.calls)):
         if value < 1:
             parser.error(f"{flag}: must be a positive integer, got {value}")
+    modes = tuple(dict.fromkeys(m.strip() for m in args.modes.split(",") if m.strip()))
+    unknown = [mode for mode in modes if mode not in RESETS]
+    if unknown or not modes:
+        parser.error(f"--modes: got {args.modes!r}; choose from {', '.join(RESETS)}")
     for task in args.tasks:
         try:
             environments.check_env_name(task)
@@ -95,14 +137,19 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--tasks: {str(error).removeprefix('env: ')}")
     rows = []
     for task in args.tasks:
-        rows.append(bench_task(task, args.lanes, args.calls))
+        rows.append(bench_task(task, args.lanes, args.calls, modes))
         row = rows[-1]
         for name, seconds in row["median_seconds"].items():
             print(f"{task} {name:>18}: {seconds * 1e3:8.1f} ms")
-        print(f"{task}: random/rollout {row['random_over_rollout']['rollout']:.2f} (rollout), "
-              f"{row['random_over_rollout']['iteration']:.2f} (iteration); a 1M-step run "
-              f"{row['run_seconds_saved_by_rollout']:.0f} s shorter with rollout resets",
-              flush=True)
+        for mode, shares in row["run_seconds"].items():
+            print(f"{task} {mode}: a 1M-step run {shares['iteration']:.1f} s = env "
+                  f"{shares['env']:.1f} + policy {shares['policy']:.1f} + learning "
+                  f"{shares['learn']:.1f}", flush=True)
+        if "random_over_rollout" in row:
+            print(f"{task}: random/rollout {row['random_over_rollout']['rollout']:.2f} "
+                  f"(rollout), {row['random_over_rollout']['iteration']:.2f} (iteration); a "
+                  f"1M-step run {row['run_seconds_saved_by_rollout']:.0f} s shorter with "
+                  "rollout resets", flush=True)
     report = {"device": jax.devices()[0].device_kind, "platform": jax.default_backend(),
               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
               "jax": jax.__version__, "rows": rows}

@@ -382,15 +382,32 @@ def test_bench_reset_times_every_mode_and_writes_the_report(tmp_path, capsys):
     (row,) = json.loads(out.read_text())["rows"]
     assert set(row["median_seconds"]) == {f"{mode} {part}" for mode in ("random", "rollout",
                                                                         "cached")
-                                          for part in ("rollout", "iteration")}
+                                          for part in ("env", "rollout", "iteration")}
     assert all(seconds > 0 for seconds in row["median_seconds"].values())
     assert row["lanes"] == 2 and row["iterations_per_run"] == 489
-    assert "pendulum: random/rollout " in capsys.readouterr().out
+    for mode, shares in row["run_seconds"].items():  # the shares add up to the iteration
+        median = {part: row["median_seconds"][f"{mode} {part}"] for part in bench.PARTS}
+        assert shares["env"] == pytest.approx(median["env"] * 489)
+        assert shares["env"] + shares["policy"] + shares["learn"] == pytest.approx(
+            shares["iteration"]) == pytest.approx(median["iteration"] * 489)
+    printed = capsys.readouterr().out
+    assert "pendulum: random/rollout " in printed and "pendulum cached: a 1M-step run" in printed
+
+
+def test_bench_reset_times_only_the_modes_asked_for(tmp_path):
+    out = tmp_path / "reset.json"
+    assert _script("bench_reset").main(["--tasks", "pendulum", "--lanes", "1", "--calls", "1",
+                                        "--modes", "cached", "--out", str(out)]) == 0
+    (row,) = json.loads(out.read_text())["rows"]
+    assert set(row["median_seconds"]) == {"cached env", "cached rollout", "cached iteration"}
+    assert set(row["run_seconds"]) == {"cached"} and "random_over_rollout" not in row
 
 
 @pytest.mark.parametrize("argv, message", [
     (["--lanes", "0"], "--lanes: must be a positive integer, got 0"),
     (["--tasks", "nope"], "--tasks: unknown environment 'nope'"),
+    (["--modes", "rollout,fresh"],
+     "--modes: got 'rollout,fresh'; choose from random, rollout, cached"),
 ])
 def test_bench_reset_refuses_bad_input_and_writes_nothing(tmp_path, capsys, argv, message):
     with pytest.raises(SystemExit) as exit_info:
