@@ -72,10 +72,12 @@ def _programs(config: ppo_jax.PPOConfig, lanes: int):
                     "iteration": lambda s: step(s)[0]}
 
 
-def bench_task(task: str, lanes: int, calls: int, modes: tuple[str, ...] = RESETS) -> dict:
+def bench_task(task: str, lanes: int, calls: int, modes: tuple[str, ...] = RESETS,
+               episode_length: int | None = None) -> dict:
     programs = {}
+    limit = {} if episode_length is None else {"episode_length": episode_length}
     for mode in modes:
-        config = ppo_jax.make_config("paper_brax", env=task, reset=mode)
+        config = ppo_jax.make_config("paper_brax", env=task, reset=mode, **limit)
         states, fns = _programs(config, lanes)
         for part, fn in fns.items():
             start = time.perf_counter()
@@ -94,6 +96,7 @@ def bench_task(task: str, lanes: int, calls: int, modes: tuple[str, ...] = RESET
     row = {
         "task": task, "lanes": lanes, "num_envs": config.num_envs,
         "unroll_length": config.unroll_length, "calls": calls,
+        "episode_length": config.episode_length,  # None: the env's own time limit
         "median_seconds": medians, "iterations_per_run": iterations,
         # Where a 1M-step run's time goes, per mode: acting with random actions, what the
         # policy adds to acting, and the learning half (GAE and SGD).
@@ -121,10 +124,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--calls", type=int, default=10, help="timed calls per variant")
     parser.add_argument("--modes", default=",".join(RESETS),
                         help="comma-separated reset modes (default: %(default)s)")
+    parser.add_argument("--episode-length", type=int, help="time limit of every task "
+                        "(default: each env's own; Table 1 runs reacher at Gym's 50)")
     parser.add_argument("--out", default="benchmarks/reset.json")
     args = parser.parse_args(argv)
-    for flag, value in (("--lanes", args.lanes), ("--calls", args.calls)):
-        if value < 1:
+    for flag, value in (("--lanes", args.lanes), ("--calls", args.calls),
+                        ("--episode-length", args.episode_length)):
+        if value is not None and value < 1:
             parser.error(f"{flag}: must be a positive integer, got {value}")
     modes = tuple(dict.fromkeys(m.strip() for m in args.modes.split(",") if m.strip()))
     unknown = [mode for mode in modes if mode not in RESETS]
@@ -137,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--tasks: {str(error).removeprefix('env: ')}")
     rows = []
     for task in args.tasks:
-        rows.append(bench_task(task, args.lanes, args.calls, modes))
+        rows.append(bench_task(task, args.lanes, args.calls, modes, args.episode_length))
         row = rows[-1]
         for name, seconds in row["median_seconds"].items():
             print(f"{task} {name:>18}: {seconds * 1e3:8.1f} ms")

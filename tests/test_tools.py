@@ -394,11 +394,13 @@ def test_bench_reset_times_every_mode_and_writes_the_report(tmp_path, capsys):
     assert "pendulum: random/rollout " in printed and "pendulum cached: a 1M-step run" in printed
 
 
-def test_bench_reset_times_only_the_modes_asked_for(tmp_path):
+def test_bench_reset_times_only_the_modes_asked_for_at_the_time_limit_given(tmp_path):
     out = tmp_path / "reset.json"
     assert _script("bench_reset").main(["--tasks", "pendulum", "--lanes", "1", "--calls", "1",
-                                        "--modes", "cached", "--out", str(out)]) == 0
+                                        "--modes", "cached", "--episode-length", "50",
+                                        "--out", str(out)]) == 0
     (row,) = json.loads(out.read_text())["rows"]
+    assert row["episode_length"] == 50
     assert set(row["median_seconds"]) == {"cached env", "cached rollout", "cached iteration"}
     assert set(row["run_seconds"]) == {"cached"} and "random_over_rollout" not in row
 
@@ -406,6 +408,7 @@ def test_bench_reset_times_only_the_modes_asked_for(tmp_path):
 @pytest.mark.parametrize("argv, message", [
     (["--lanes", "0"], "--lanes: must be a positive integer, got 0"),
     (["--tasks", "nope"], "--tasks: unknown environment 'nope'"),
+    (["--episode-length", "0"], "--episode-length: must be a positive integer, got 0"),
     (["--modes", "rollout,fresh"],
      "--modes: got 'rollout,fresh'; choose from random, rollout, cached"),
 ])

@@ -607,10 +607,10 @@ class BackgroundCompile:
 
     With `after` (another `BackgroundCompile`), the compile begins only once that one has
     ended, however it ended: a chain of them compiles one at a time, in order. Compiles
-    that run side by side share the host (Python tracing holds the GIL) and, on a GPU, the
-    autotuner's timings, so each of them finishes later than it would alone. `began_at` is
-    the `time.time()` at which the compile began (None until then); the seconds exclude
-    the wait.
+    side by side share the host's cores and the GIL (tracing is Python), so each finishes
+    later than it would alone: three at once took 65 s each on an H100 host, where each
+    alone took 29-30 s. `began_at` is the `time.time()` at which the compile began (None
+    until then); the seconds exclude the wait.
     """
 
     def __init__(self, lower: Any, *args: Any, after: BackgroundCompile | None = None):
