@@ -184,3 +184,44 @@ def test_plots_read_old_runs_eval_at_the_rows_step(tmp_path):
     path.write_text('{"step": 10, "eval_return": 1.0}\n{"step": 20, "episode_return": 2.0}\n')
     columns = plotting.read_metrics(path)
     np.testing.assert_array_equal(columns["eval_step"], [10, 20])
+
+
+def _full_scan_episodes(env, act, key, num_episodes, episode_length):
+    """The reference: every one of `episode_length` steps, however early the episodes end."""
+    reset_key, act_key = jax.random.split(key)
+    state = jax.vmap(env.reset)(jax.random.split(reset_key, num_episodes))
+
+    def one_step(carry, step_key):
+        state, returns, lengths, finished = carry
+        state = jax.vmap(env.step)(state, act(state.obs, step_key))
+        ended = (state.done > 0) & ~finished
+        returns = jax.numpy.where(ended, state.info["ended_return"], returns)
+        lengths = jax.numpy.where(ended, state.info["ended_length"], lengths)
+        return (state, returns, lengths, finished | ended), None
+
+    zeros = jax.numpy.zeros((num_episodes,))
+    carry = (state, zeros, zeros, jax.numpy.zeros((num_episodes,), bool))
+    (_, returns, lengths, _), _ = jax.lax.scan(one_step, carry,
+                                               jax.random.split(act_key, episode_length))
+    return returns, lengths
+
+
+@pytest.mark.parametrize("name, limit", [("cartpole", 500), ("pendulum", 200)])
+def test_run_episodes_stops_when_every_episode_has_ended(name, limit):
+    env = environments.make_env(name)
+    low, high = environments.action_range(env)
+
+    def act(obs, key):
+        return jax.random.uniform(key, (obs.shape[0], env.action_size), minval=low,
+                                  maxval=high)
+
+    key = jax.random.PRNGKey(3)
+    result = jax.jit(lambda k: evaluate.run_episodes(env, act, k, 16, limit))(key)
+    returns, lengths = jax.jit(_full_scan_episodes, static_argnums=(0, 1, 3, 4))(
+        env, act, key, 16, limit)
+    # The same episodes (float sums may differ in the last bits: two programs, two fusions).
+    np.testing.assert_allclose(result["returns"], returns, rtol=1e-5)
+    np.testing.assert_array_equal(result["lengths"], lengths)
+    # Random cartpole falls well before its limit; pendulum never terminates.
+    assert int(result["steps"]) == int(np.max(lengths))
+    assert (int(result["steps"]) < limit) == (name == "cartpole")

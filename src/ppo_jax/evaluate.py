@@ -35,24 +35,33 @@ def run_episodes(env: Env, act: ActFn, key: jax.Array, num_episodes: int,
       episode_length: steps to run.
 
     Returns:
-      `{"returns": [E], "lengths": [E]}` of the first episode of every slot.
+      `{"returns": [E], "lengths": [E]}` of the first episode of every slot, and `"steps"`:
+      the env steps run. The loop stops once every slot has finished its episode, so a
+      policy whose episodes all end early (a falling Hopper, a random policy) costs only
+      the longest episode's steps. Step t acts with the t-th of `episode_length` keys
+      split from the key, so the results do not depend on where the loop stops.
     """
     reset_key, act_key = jax.random.split(key)
     state = jax.vmap(env.reset)(jax.random.split(reset_key, num_episodes))
+    step_keys = jax.random.split(act_key, episode_length)
 
-    def one_step(carry, step_key):
-        state, returns, lengths, finished = carry
-        state = jax.vmap(env.step)(state, act(state.obs, step_key))
+    def running(carry):
+        steps, *_, finished = carry
+        return (steps < episode_length) & ~jnp.all(finished)
+
+    def one_step(carry):
+        steps, state, returns, lengths, finished = carry
+        state = jax.vmap(env.step)(state, act(state.obs, step_keys[steps]))
         ended = (state.done > 0) & ~finished
         returns = jnp.where(ended, state.info["ended_return"], returns)
         lengths = jnp.where(ended, state.info["ended_length"], lengths)
-        return (state, returns, lengths, finished | ended), None
+        return steps + 1, state, returns, lengths, finished | ended
 
     zeros = jnp.zeros((num_episodes,), jnp.float32)
-    carry = (state, zeros, zeros, jnp.zeros((num_episodes,), bool))
-    (_, returns, lengths, _), _ = jax.lax.scan(
-        one_step, carry, jax.random.split(act_key, episode_length))
-    return {"returns": returns, "lengths": lengths}
+    carry = (jnp.zeros((), jnp.int32), state, zeros, zeros,
+             jnp.zeros((num_episodes,), bool))
+    steps, _, returns, lengths, _ = jax.lax.while_loop(running, one_step, carry)
+    return {"returns": returns, "lengths": lengths, "steps": steps}
 
 
 def episode_length_of(config: PPOConfig, env: Env) -> int:
@@ -62,7 +71,7 @@ def episode_length_of(config: PPOConfig, env: Env) -> int:
 
 def make_evaluator(config: PPOConfig, num_episodes: int | None = None,
                    deterministic: bool = True) -> Any:
-    """A jitted `(params, obs_stats, key) -> {"returns": [E], "lengths": [E]}`.
+    """A jitted `(params, obs_stats, key) -> {"returns": [E], "lengths": [E], "steps"}`
 
     Runs `num_episodes` envs in parallel for one episode each (up to the time limit) and
     reports the return and length of the first episode of every slot.
@@ -192,7 +201,7 @@ def record_inline(evaluation: InlineEval, env_state: State, seen: PassengerSteps
 def make_policy_evaluator(config: PPOConfig, policy: Callable[..., jax.Array],
                           num_episodes: int, *, deterministic: bool = True,
                           episode_length: int | None = None) -> Callable[[jax.Array], Any]:
-    """A jitted `key -> {"returns": [E], "lengths": [E]}` for a policy from `load_policy`.
+    """A jitted `key -> {"returns": [E], "lengths": [E], "steps"}` for a policy from `load_policy`.
 
     Args:
       config: the run's config (which env, its wrappers and time limit).
