@@ -71,7 +71,7 @@ def episode_length_of(config: PPOConfig, env: Env) -> int:
 
 def make_evaluator(config: PPOConfig, num_episodes: int | None = None,
                    deterministic: bool = True) -> Any:
-    """A jitted `(params, obs_stats, key) -> {"returns": [E], "lengths": [E], "steps"}`
+    """A jitted `(params, obs_stats, key) -> {"returns": [E], "lengths": [E], "steps"}`.
 
     Runs `num_episodes` envs in parallel for one episode each (up to the time limit) and
     reports the return and length of the first episode of every slot.
