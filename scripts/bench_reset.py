@@ -73,11 +73,17 @@ def _programs(config: ppo_jax.PPOConfig, lanes: int):
 
 
 def bench_task(task: str, lanes: int, calls: int, modes: tuple[str, ...] = RESETS,
-               episode_length: int | None = None) -> dict:
+               episode_length: int | None = None, actors: int | None = None,
+               sgd_unroll: int = 1) -> dict:
     programs = {}
-    limit = {} if episode_length is None else {"episode_length": episode_length}
+    overrides = {"sgd_unroll": sgd_unroll}
+    if episode_length is not None:
+        overrides["episode_length"] = episode_length
+    if actors is not None:  # the same 2,048-step horizon, split over more or fewer actors
+        horizon = ppo_jax.make_config("paper_brax").batch_size
+        overrides.update(num_envs=actors, unroll_length=horizon // actors)
     for mode in modes:
-        config = ppo_jax.make_config("paper_brax", env=task, reset=mode, **limit)
+        config = ppo_jax.make_config("paper_brax", env=task, reset=mode, **overrides)
         states, fns = _programs(config, lanes)
         for part, fn in fns.items():
             start = time.perf_counter()
@@ -95,7 +101,7 @@ def bench_task(task: str, lanes: int, calls: int, modes: tuple[str, ...] = RESET
     iterations = -(-config.total_steps // config.batch_size)
     row = {
         "task": task, "lanes": lanes, "num_envs": config.num_envs,
-        "unroll_length": config.unroll_length, "calls": calls,
+        "unroll_length": config.unroll_length, "sgd_unroll": config.sgd_unroll, "calls": calls,
         "episode_length": config.episode_length,  # None: the env's own time limit
         "median_seconds": medians, "iterations_per_run": iterations,
         # Where a 1M-step run's time goes, per mode: acting with random actions, what the
@@ -126,12 +132,20 @@ def main(argv: list[str] | None = None) -> int:
                         help="comma-separated reset modes (default: %(default)s)")
     parser.add_argument("--episode-length", type=int, help="time limit of every task "
                         "(default: each env's own; Table 1 runs reacher at Gym's 50)")
+    parser.add_argument("--actors", type=int, help="actors per run, the 2,048-step horizon "
+                        "split over them (default: the preset's 64 x 32 steps)")
+    parser.add_argument("--sgd-unroll", type=int, default=1,
+                        help="PPOConfig.sgd_unroll (default: %(default)s)")
     parser.add_argument("--out", default="benchmarks/reset.json")
     args = parser.parse_args(argv)
     for flag, value in (("--lanes", args.lanes), ("--calls", args.calls),
-                        ("--episode-length", args.episode_length)):
+                        ("--episode-length", args.episode_length), ("--actors", args.actors),
+                        ("--sgd-unroll", args.sgd_unroll)):
         if value is not None and value < 1:
             parser.error(f"{flag}: must be a positive integer, got {value}")
+    horizon = ppo_jax.make_config("paper_brax").batch_size
+    if args.actors is not None and horizon % args.actors:
+        parser.error(f"--actors: the horizon {horizon} must divide by it, got {args.actors}")
     modes = tuple(dict.fromkeys(m.strip() for m in args.modes.split(",") if m.strip()))
     unknown = [mode for mode in modes if mode not in RESETS]
     if unknown or not modes:
@@ -143,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--tasks: {str(error).removeprefix('env: ')}")
     rows = []
     for task in args.tasks:
-        rows.append(bench_task(task, args.lanes, args.calls, modes, args.episode_length))
+        rows.append(bench_task(task, args.lanes, args.calls, modes, args.episode_length,
+                               args.actors, args.sgd_unroll))
         row = rows[-1]
         for name, seconds in row["median_seconds"].items():
             print(f"{task} {name:>18}: {seconds * 1e3:8.1f} ms")

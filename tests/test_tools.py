@@ -398,9 +398,11 @@ def test_bench_reset_times_only_the_modes_asked_for_at_the_time_limit_given(tmp_
     out = tmp_path / "reset.json"
     assert _script("bench_reset").main(["--tasks", "pendulum", "--lanes", "1", "--calls", "1",
                                         "--modes", "cached", "--episode-length", "50",
+                                        "--actors", "128", "--sgd-unroll", "4",
                                         "--out", str(out)]) == 0
     (row,) = json.loads(out.read_text())["rows"]
     assert row["episode_length"] == 50
+    assert (row["num_envs"], row["unroll_length"], row["sgd_unroll"]) == (128, 16, 4)
     assert set(row["median_seconds"]) == {"cached env", "cached rollout", "cached iteration"}
     assert set(row["run_seconds"]) == {"cached"} and "random_over_rollout" not in row
 
@@ -409,6 +411,8 @@ def test_bench_reset_times_only_the_modes_asked_for_at_the_time_limit_given(tmp_
     (["--lanes", "0"], "--lanes: must be a positive integer, got 0"),
     (["--tasks", "nope"], "--tasks: unknown environment 'nope'"),
     (["--episode-length", "0"], "--episode-length: must be a positive integer, got 0"),
+    (["--actors", "100"], "--actors: the horizon 2048 must divide by it, got 100"),
+    (["--sgd-unroll", "0"], "--sgd-unroll: must be a positive integer, got 0"),
     (["--modes", "rollout,fresh"],
      "--modes: got 'rollout,fresh'; choose from random, rollout, cached"),
 ])

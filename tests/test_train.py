@@ -1,5 +1,6 @@
 """The compiled PPO iteration, the SGD phase, the whole run, and config validation."""
 
+import dataclasses
 import logging
 
 import chex
@@ -252,6 +253,16 @@ def test_ppo_update_on_a_hand_built_batch(kl_update):
     assert not _trees_equal(state.key, new_state.key)
 
 
+def test_sgd_unroll_changes_speed_only(kl_config, kl_update):
+    state, batch, new_state, metrics = kl_update
+    unrolled = dataclasses.replace(kl_config, sgd_unroll=2)
+    again, again_metrics = ppo_jax.ppo_update(state, batch, unrolled)
+    for a, b in zip(_numpy_leaves(new_state.params), _numpy_leaves(again.params), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(float(metrics["kl_final"]), float(again_metrics["kl_final"]),
+                               rtol=1e-4)
+
+
 def _beta_rule(beta, kl_mean, target):
     if kl_mean < target / 1.5:
         return beta / 2
@@ -333,6 +344,7 @@ def test_ppo_clip_learns_probe_target():
     (dict(num_envs=0), "num_envs"),
     (dict(kl_target=0.0), "kl_target"),
     (dict(reset="sometimes"), "reset"),
+    (dict(sgd_unroll=0), "sgd_unroll"),
 ])
 def test_invalid_config_names_the_field(changes, field):
     with pytest.raises(ValueError, match=field):

@@ -70,6 +70,9 @@ class PPOConfig:
     unroll_length: int = _field(128, "steps each actor runs per iteration, T")
     num_minibatches: int = _field(4, "minibatches per epoch; N*T must divide by it")
     num_epochs: int = _field(10, "epochs of minibatch SGD per iteration, K")
+    sgd_unroll: int = _field(1, "minibatch steps per pass of the compiled SGD loop "
+                             "(lax.scan's unroll): a speed knob only, the same updates; "
+                             "larger values compile longer")
     total_steps: int = _field(1_000_000, "environment steps of the whole run")
     # Objective.
     objective: str = _field("clip", "surrogate: pg (vanilla policy gradient), cpi (unclipped "
@@ -229,8 +232,8 @@ def validate(config: PPOConfig) -> None:
     _check(c.backend is None or c.backend in BACKENDS, "backend",
            f"got {c.backend!r}; choose one of: {', '.join(BACKENDS)}")
     _check(isinstance(c.env, str) and bool(c.env), "env", "must be a non-empty name")
-    for name in ("num_envs", "unroll_length", "num_minibatches", "num_epochs", "total_steps",
-                 "log_every", "eval_episodes", "keep_checkpoints"):
+    for name in ("num_envs", "unroll_length", "num_minibatches", "num_epochs", "sgd_unroll",
+                 "total_steps", "log_every", "eval_episodes", "keep_checkpoints"):
         value = getattr(c, name)
         _check(isinstance(value, int) and not isinstance(value, bool) and value > 0, name,
                f"must be a positive integer, got {value!r}")

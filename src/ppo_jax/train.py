@@ -284,7 +284,8 @@ def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
         minibatches = jax.tree.map(
             lambda x: x[order].reshape((config.num_minibatches, -1) + x.shape[1:]), samples)
         minibatches = sharding.constrain_batch(minibatches, mesh, axis=1)
-        return jax.lax.scan(minibatch_step, carry, minibatches)
+        return jax.lax.scan(minibatch_step, carry, minibatches,
+                            unroll=min(config.sgd_unroll, config.num_minibatches))
 
     (params, opt_state), sgd_metrics = jax.lax.scan(
         epoch, (state.params, state.opt_state), jax.random.split(epochs_key, config.num_epochs))
