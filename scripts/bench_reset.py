@@ -50,11 +50,9 @@ def _programs(config: ppo_jax.PPOConfig, lanes: int):
     networks = train.make_networks(config, env.action_size)
     keys = jax.random.split(jax.random.PRNGKey(0), lanes)
     states = jax.jit(jax.vmap(lambda key: ppo_jax.init(config, key)))(keys)
-    low, high = environments.action_range(env)
 
     def random_actions(obs, key):
-        action = jax.random.uniform(key, (obs.shape[0], env.action_size), minval=low,
-                                    maxval=high)
+        action = environments.random_actions(env, key, obs.shape[0])
         return rollout.PolicyOutput(action, action, jnp.zeros(obs.shape[0]))
 
     def act_randomly(state):  # the rollout of collect_fn, with random actions

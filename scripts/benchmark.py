@@ -224,8 +224,11 @@ def _raw_env(row: Row):
 
 
 def measure_raw(row: Row, rec: _Recorder, budget_end: float) -> None:
-    """Raw env-step rate: scan of vmapped env.step, uniform random actions in [-1, 1]."""
+    """Raw env-step rate: scan of vmapped env.step, uniform random actions in the env's
+    action range ([-1, 1] for Brax's envs)."""
     import jax
+
+    from ppo_jax import environments
 
     env = _raw_env(row)
     keys = jax.random.split(jax.random.PRNGKey(1), row.num_envs)
@@ -233,8 +236,7 @@ def measure_raw(row: Row, rec: _Recorder, budget_end: float) -> None:
 
     def run(state, key):
         def body(state, step_key):
-            action = jax.random.uniform(step_key, (row.num_envs, env.action_size),
-                                        minval=-1.0, maxval=1.0)
+            action = environments.random_actions(env, step_key, row.num_envs)
             return jax.vmap(env.step)(state, action), None
 
         state, _ = jax.lax.scan(body, state, jax.random.split(key, row.raw_steps))

@@ -316,12 +316,10 @@ def random_policy_program(config: ppo_jax.PPOConfig, num_episodes: int) -> Any:
     """The jitted `key -> returns` of `num_episodes` episodes of uniformly random actions in
     the env's action range (each episode its own env slot; the first episode's return)."""
     env = environments.make_env_from_config(config)
-    low, high = environments.action_range(env)
     length = episode_length_of(config, env)
 
     def act(obs: jax.Array, step_key: jax.Array) -> jax.Array:
-        return jax.random.uniform(step_key, (obs.shape[0], env.action_size), minval=low,
-                                  maxval=high)
+        return environments.random_actions(env, step_key, obs.shape[0])
 
     return jax.jit(lambda key: run_episodes(env, act, key, num_episodes, length)["returns"])
 

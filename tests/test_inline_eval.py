@@ -209,11 +209,9 @@ def _full_scan_episodes(env, act, key, num_episodes, episode_length):
 @pytest.mark.parametrize("name, limit", [("cartpole", 500), ("pendulum", 200)])
 def test_run_episodes_stops_when_every_episode_has_ended(name, limit):
     env = environments.make_env(name)
-    low, high = environments.action_range(env)
 
     def act(obs, key):
-        return jax.random.uniform(key, (obs.shape[0], env.action_size), minval=low,
-                                  maxval=high)
+        return environments.random_actions(env, key, obs.shape[0])
 
     key = jax.random.PRNGKey(3)
     result = jax.jit(lambda k: evaluate.run_episodes(env, act, k, 16, limit))(key)

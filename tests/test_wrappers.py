@@ -254,3 +254,11 @@ def test_rollout_reset_redraws_starts_once_per_rollout():
             starts.append(float(state.obs[0]))
         assert starts[-2:] == [stored, stored]  # both episodes of a rollout restart there
     assert len(set(starts)) == 3  # and every rollout draws a new start
+
+
+def test_random_actions_fill_the_env_action_range():
+    env = environments.make_env("pendulum")
+    actions = np.asarray(environments.random_actions(env, jax.random.key(0), 4000))
+    assert actions.shape == (4000, env.action_size)
+    assert actions.min() >= -2.0 and actions.max() <= 2.0
+    assert actions.min() < -1.95 and actions.max() > 1.95  # covered, not only respected

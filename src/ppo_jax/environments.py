@@ -115,6 +115,12 @@ def action_range(env: Env) -> tuple[float, float]:
     return float(low), float(high)
 
 
+def random_actions(env: Env, key: jax.Array, batch: int) -> jax.Array:
+    """`[batch, action_size]` actions drawn uniformly from the env's action range."""
+    low, high = action_range(env)
+    return jax.random.uniform(key, (batch, env.action_size), minval=low, maxval=high)
+
+
 def make_env(name: str, *, backend: str | None = None, episode_length: int | None = None,
              reset: str = "random", nan_termination: bool = True) -> Env:
     """The env `name` inside our wrapper stack (see the module docstring)."""
