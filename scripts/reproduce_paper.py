@@ -66,6 +66,7 @@ of a staged Table 1, repeated with the returned results/ copied back until it sa
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -73,6 +74,7 @@ import pathlib
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from typing import Any, NamedTuple
 
@@ -324,9 +326,16 @@ def random_policy_program(config: ppo_jax.PPOConfig, num_episodes: int) -> Any:
     return jax.jit(lambda key: run_episodes(env, act, key, num_episodes, length)["returns"])
 
 
-def device_name() -> str:
-    device = jax.devices()[0]
+def device_name(device: Any = None) -> str:
+    device = device or jax.devices()[0]
     return f"{device.platform}: {device.device_kind}"
+
+
+def random_on_host(args: argparse.Namespace) -> bool:
+    """Whether the random-policy jobs run on the host CPU, beside the accelerator's jobs."""
+    if args.random_on == "auto":
+        return jax.default_backend() != "cpu"
+    return args.random_on == "host"
 
 
 def _slug(text: str) -> str:
@@ -491,12 +500,14 @@ class PreparedJob:
     """A job whose program builds and compiles in a thread (`BackgroundCompile`), so that it
     can overlap the jobs before it; with `after` (the job prepared before it), the compile
     begins once that one's has ended. `run()` waits for the compile, runs the program and
-    returns the job's parts' results, by cache name."""
+    returns the job's parts' results, by cache name. With `device`, the program is built,
+    compiled and run on that device instead of the default one."""
 
     RANDOM_KEY = 12345
 
-    def __init__(self, args: argparse.Namespace, job: Job, after: PreparedJob | None = None):
-        self.args, self.job = args, job
+    def __init__(self, args: argparse.Namespace, job: Job, after: PreparedJob | None = None,
+                 device: Any = None):
+        self.args, self.job, self.device = args, job, device
         self.spec = make_spec(args, job.task)
         self.groups: list[Group] = []
         self.names: list[list[str]] = []
@@ -514,15 +525,26 @@ class PreparedJob:
         self.compiling = runner.BackgroundCompile(
             self._lower, after=None if after is None else after.compiling)
 
+    def _on_device(self) -> Any:
+        """The device as the default one (jax's setting is per thread), or no change."""
+        return (contextlib.nullcontext() if self.device is None
+                else jax.default_device(self.device))
+
     def _lower(self) -> Any:
-        if self.job.kind == "random":
-            self.inputs = (jax.random.PRNGKey(self.RANDOM_KEY),)
-            program = random_policy_program(task_config(self.spec), self.args.random_episodes)
-        else:
-            program, self.inputs = lanes_program(self.groups)
-        return program.lower(*self.inputs)
+        with self._on_device():
+            if self.job.kind == "random":
+                self.inputs = (jax.random.PRNGKey(self.RANDOM_KEY),)
+                program = random_policy_program(task_config(self.spec),
+                                                self.args.random_episodes)
+            else:
+                program, self.inputs = lanes_program(self.groups)
+            return program.lower(*self.inputs)
 
     def run(self) -> dict[str, dict[str, Any]]:
+        with self._on_device():
+            return self._run()
+
+    def _run(self) -> dict[str, dict[str, Any]]:
         compiled, compile_s = self.compiling.result()
         start = time.perf_counter()
         outputs = compiled(*self.inputs)
@@ -545,7 +567,7 @@ class PreparedJob:
         # job before it (elapsed_seconds counts overlaps once).
         shared = {"wall_s": compile_s + time.perf_counter() - start,
                   "started_at": self.compiling.began_at, "ended_at": time.time(),
-                  "device": device_name()}
+                  "device": device_name(self.device)}
         if len(self.job.parts) > 1:
             shared["program"] = str(self.job)  # the parts' times are the whole program's
         return {part.cache_name: {"spec": job_spec(self.args, part), **parts[part.cache_name],
@@ -556,7 +578,9 @@ class PreparedJob:
 def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
              deadline: float | None) -> list[Job]:
     """Runs the jobs not cached yet, in order, the next `--compile-ahead` jobs prepared
-    while one runs; returns those left out by the time budget.
+    while one runs; returns those left out by the time budget. With `--random-on host`, the
+    random-policy jobs run on the host CPU beside the others (`HostJobs`), from the moment
+    the first program has compiled; the call returns once they have ended too.
 
     One job compiling ahead is not enough: a random-policy job runs for seconds, far less
     than the next task program takes to compile, so the GPU would wait on that compile.
@@ -567,6 +591,9 @@ def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
     """
     skipped: list[Job] = []
     queue = [job for job in jobs if not is_done(args, cache, job)]
+    host_jobs = [job for job in queue if job.kind == "random"] if random_on_host(args) else []
+    queue = [job for job in queue if job not in host_jobs]
+    host: HostJobs | None = None
     last: list[PreparedJob] = []  # the job prepared last: the next one compiles after it
 
     def take(ahead_s: float) -> tuple[PreparedJob, float] | None:
@@ -608,15 +635,60 @@ def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
             break
         current, estimate = pending.pop(0)
         fill(args.compile_ahead, estimate)  # these compile while `current` runs
-        parts = current.run()
-        for name, part in parts.items():
-            cache.save(name, part)
-        data = next(iter(parts.values()))
-        timing = (f"compile {data['compile_s']:.1f} s, run {data['run_s']:.1f} s, "
-                  f"{data['sps'] / 1e3:.0f}k env steps/s" if "sps" in data
-                  else f"score {data['score']:.1f}")
-        print(f"[{current.job}] done: {timing}", flush=True)
+        if host_jobs and host is None:  # once the first program has compiled
+            host = HostJobs(args, cache, host_jobs, after=current.compiling)
+        _finish(cache, current.job, current.run())
+    if host_jobs and host is None:
+        host = HostJobs(args, cache, host_jobs)
+    if host is not None:
+        host.join()
     return skipped
+
+
+def _finish(cache: Cache, job: Job, parts: dict[str, dict[str, Any]]) -> None:
+    """Saves a job's results and prints its line."""
+    for name, part in parts.items():
+        cache.save(name, part)
+    data = next(iter(parts.values()))
+    timing = (f"compile {data['compile_s']:.1f} s, run {data['run_s']:.1f} s, "
+              f"{data['sps'] / 1e3:.0f}k env steps/s" if "sps" in data
+              else f"score {data['score']:.1f}")
+    print(f"[{job}] done: {timing}", flush=True)
+
+
+class HostJobs:
+    """Random-policy jobs run one after another on the host CPU, in a thread beside the
+    accelerator's jobs (`--random-on host`). They are small programs of a few hundred
+    envs whose steps are latency-bound: on the accelerator they held it for 29 s between
+    the task programs of the whole Table 1 (H100, results/table1_rollout/raw/), time
+    the host's idle cores can take over. With `after` (the first task program's compile),
+    they begin once it has ended, so as not to slow it down while the accelerator waits.
+    `join()` waits for them and re-raises the thread's error."""
+
+    def __init__(self, args: argparse.Namespace, cache: Cache, jobs: list[Job],
+                 after: runner.BackgroundCompile | None = None):
+        self._error: BaseException | None = None
+
+        def work() -> None:
+            if after is not None:
+                after.wait()
+            try:
+                cpu = jax.devices("cpu")[0]
+                for job in jobs:
+                    if is_done(args, cache, job) or not _claim(args, job):
+                        continue  # another worker has it
+                    print(f"[{job}] compiling on the host CPU ...", flush=True)
+                    _finish(cache, job, PreparedJob(args, job, device=cpu).run())
+            except BaseException as error:  # handed to join()
+                self._error = error
+
+        self._thread = threading.Thread(target=work, name="ppo-jax-host-jobs")
+        self._thread.start()
+
+    def join(self) -> None:
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
 
 
 def planned_jobs(args: argparse.Namespace, cache: Cache) -> list[Job]:
@@ -1257,6 +1329,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--compile-ahead", type=int, default=2,
                         help="jobs prepared while one runs; they compile in a thread one "
                         "at a time, in run order (default 2)")
+    parser.add_argument("--random-on", choices=("auto", "host", "device"), default="auto",
+                        help="where the random-policy jobs run: 'host' on the host CPU in a "
+                        "thread beside the task programs, 'device' in the job queue on the "
+                        "default device; 'auto' (default) is 'host' unless the default "
+                        "device is the CPU")
     parser.add_argument("--dry-run", action="store_true",
                         help="print the plan and the GPU time estimate, run nothing")
     parser.add_argument("--workers", type=int, default=1, help="run the jobs in this many "
@@ -1347,16 +1424,20 @@ def print_estimate(args: argparse.Namespace, jobs: list[Job]) -> float:
     print(f"{'job':<56} {'backend':<12} {'lanes':>5} {'est. s':>8}")
     total = 0.0
     estimated = []  # the jobs with an estimate
+    host = random_on_host(args)
     for job in jobs:
-        seconds = estimate_seconds(args, job)
+        on_host = host and job.kind == "random"
+        seconds = None if on_host else estimate_seconds(args, job)
         total += seconds or 0.0
         if seconds is not None:
             estimated.append(job)
         lanes = sum({"table1": len(args.settings) * args.seeds, "random": args.random_episodes
                      }.get(part.kind, args.seeds) for part in job.parts)
         print(f"{str(job):<56} {make_spec(args, job.task).backend or 'own':<12} {lanes:>5} "
-              f"{_fmt(seconds, 0):>8}")
+              f"{'host CPU' if on_host else _fmt(seconds, 0):>8}")
     print(f"{'total on one GPU':<75} {total:>8.0f}  (~{total / 60:.1f} min)")
+    if host and any(job.kind == "random" for job in jobs):
+        print("  (the random-policy jobs run on the host CPU beside it: --random-on)")
     if args.compile_ahead and len(jobs) > 1:
         # Every compile but the first overlaps the job running before it.
         hidden = sum(EST_RANDOM_COMPILE_S if job.kind == "random" else EST_COMPILE_S

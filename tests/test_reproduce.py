@@ -279,6 +279,23 @@ def test_dry_run_prints_an_estimate(capsys, tmp_path):
     assert "compiles hidden" not in capsys.readouterr().out
 
 
+def test_dry_run_leaves_the_host_jobs_out_of_the_gpu_total(capsys, tmp_path):
+    totals = {}
+    for where in ("device", "host"):
+        assert repro.main(["--dry-run", "--experiment", "table1", "--random-on", where,
+                           "--out", str(tmp_path / "out")]) == 0
+        lines = capsys.readouterr().out.splitlines()
+        total = next(line for line in lines if line.startswith("total on one GPU"))
+        totals[where] = float(total.split()[4])
+        random = next(line for line in lines if line.startswith("random:brax/hopper "))
+        assert random.endswith("host CPU") == (where == "host")
+    # Seven random jobs leave the total: each has its own estimate on the device.
+    args = repro.parse_args(["--experiment", "table1"])
+    left = sum(repro.estimate_seconds(args, repro.Job("random", task))
+               for task in repro.PAPER_TASKS)
+    assert totals["device"] - totals["host"] == pytest.approx(left, abs=1.0)
+
+
 def test_finished_table1_leaves_one_comparison_program_per_task(tmp_path):
     args = repro.parse_args(["--out", str(tmp_path), "--tasks", "brax/hopper,brax/reacher"])
     cache = repro.Cache(tmp_path, [], False)
@@ -436,6 +453,25 @@ def test_toy_rerun_reuses_the_finished_tasks(toy_out):
     assert "running" not in result.stdout  # nothing was trained again
     after = json.loads((toy_out / "table1.json").read_text())
     assert after["per_task"] == before["per_task"]
+
+
+def test_toy_random_jobs_on_the_host_thread_give_the_same_scores(toy_out, tmp_path):
+    # --random-on host: the random-policy jobs leave the queue for a thread of their own,
+    # which begins once the first task program has compiled. On this CPU the program and
+    # its device are the ones the queue would use, so the scores are the same.
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    result = subprocess.run([sys.executable, str(SCRIPT), "--toy", "--experiment", "table1",
+                             "--tasks", "pendulum", "--random-on", "host", "--out",
+                             str(tmp_path)], cwd=ROOT, env=env, capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "[random:pendulum] compiling on the host CPU" in result.stdout
+    raw = {path.stem: json.loads(path.read_text()) for path in (tmp_path / "raw").glob("*")}
+    program, random = raw["table1__pendulum"], raw["random__pendulum"]
+    assert random["started_at"] >= program["started_at"] + program["compile_s"]
+    assert random["device"] == "cpu: cpu"
+    before = json.loads((toy_out / "raw" / "random__pendulum.json").read_text())
+    assert random["returns"] == before["returns"]
 
 
 def test_toy_workers_run_only_the_missing_jobs(toy_out, tmp_path):

@@ -619,7 +619,7 @@ class BackgroundCompile:
 
         def work() -> None:
             if after is not None:
-                after._thread.join()
+                after.wait()
             start = self.began_at = time.time()
             try:
                 self._outcome = (lower(*args).compile(), time.time() - start)
@@ -632,6 +632,10 @@ class BackgroundCompile:
     def done(self) -> bool:
         """Whether the compile has ended (result() would not wait)."""
         return not self._thread.is_alive()
+
+    def wait(self) -> None:
+        """Waits for the compile to end, however it ends (result() gives the outcome)."""
+        self._thread.join()
 
     def result(self) -> tuple[Any, float]:
         self._thread.join()
