@@ -72,8 +72,9 @@ def _programs(config: ppo_jax.PPOConfig, lanes: int):
 
 def bench_task(task: str, lanes: int, calls: int, modes: tuple[str, ...] = RESETS,
                episode_length: int | None = None, actors: int | None = None,
-               sgd_unroll: int = 1) -> dict:
+               sgd_unroll: int = 1, parts: tuple[str, ...] = PARTS) -> dict:
     programs = {}
+    compile_seconds = {}
     overrides = {"sgd_unroll": sgd_unroll}
     if episode_length is not None:
         overrides["episode_length"] = episode_length
@@ -84,10 +85,13 @@ def bench_task(task: str, lanes: int, calls: int, modes: tuple[str, ...] = RESET
         config = ppo_jax.make_config("paper_brax", env=task, reset=mode, **overrides)
         states, fns = _programs(config, lanes)
         for part, fn in fns.items():
+            if part not in parts:
+                continue
             start = time.perf_counter()
             programs[mode, part] = [fn, jax.block_until_ready(fn(states))]  # compile, warm up
+            compile_seconds[f"{mode} {part}"] = time.perf_counter() - start
             print(f"  {task} {mode:<8} {part:<9} compiled in "
-                  f"{time.perf_counter() - start:.1f} s", flush=True)
+                  f"{compile_seconds[f'{mode} {part}']:.1f} s", flush=True)
     times = {key: [] for key in programs}
     for _ in range(calls):
         for key, entry in programs.items():
@@ -97,25 +101,35 @@ def bench_task(task: str, lanes: int, calls: int, modes: tuple[str, ...] = RESET
     medians = {f"{mode} {part}": statistics.median(times[mode, part])
                for mode, part in programs}
     iterations = -(-config.total_steps // config.batch_size)
+
+    def run_seconds(mode: str) -> dict[str, float]:
+        """Where a 1M-step run's time goes: acting with random actions, what the policy adds
+        to acting, and the learning half (GAE and SGD); the shares of the parts timed."""
+        run = {part: medians[f"{mode} {part}"] * iterations for part in PARTS
+               if f"{mode} {part}" in medians}
+        shares = {"env": run.get("env")}
+        if {"env", "rollout"} <= set(run):
+            shares["policy"] = run["rollout"] - run["env"]
+        if {"rollout", "iteration"} <= set(run):
+            shares["learn"] = run["iteration"] - run["rollout"]
+        shares["iteration"] = run.get("iteration")
+        return {name: value for name, value in shares.items() if value is not None}
+
     row = {
         "task": task, "lanes": lanes, "num_envs": config.num_envs,
         "unroll_length": config.unroll_length, "sgd_unroll": config.sgd_unroll, "calls": calls,
         "episode_length": config.episode_length,  # None: the env's own time limit
-        "median_seconds": medians, "iterations_per_run": iterations,
-        # Where a 1M-step run's time goes, per mode: acting with random actions, what the
-        # policy adds to acting, and the learning half (GAE and SGD).
-        "run_seconds": {mode: {
-            "env": medians[f"{mode} env"] * iterations,
-            "policy": (medians[f"{mode} rollout"] - medians[f"{mode} env"]) * iterations,
-            "learn": (medians[f"{mode} iteration"] - medians[f"{mode} rollout"]) * iterations,
-            "iteration": medians[f"{mode} iteration"] * iterations} for mode in modes},
+        "median_seconds": medians, "compile_seconds": compile_seconds,
+        "iterations_per_run": iterations,
+        "run_seconds": {mode: run_seconds(mode) for mode in modes},
     }
     if {"random", "rollout"} <= set(modes):
+        timed = [part for part in ("rollout", "iteration") if part in parts]
         row["random_over_rollout"] = {part: medians[f"random {part}"]
-                                      / medians[f"rollout {part}"]
-                                      for part in ("rollout", "iteration")}
-        row["run_seconds_saved_by_rollout"] = (medians["random iteration"]
-                                               - medians["rollout iteration"]) * iterations
+                                      / medians[f"rollout {part}"] for part in timed}
+        if "iteration" in timed:
+            row["run_seconds_saved_by_rollout"] = (medians["random iteration"]
+                                                   - medians["rollout iteration"]) * iterations
     return row
 
 
@@ -134,6 +148,8 @@ def main(argv: list[str] | None = None) -> int:
                         "split over them (default: the preset's 64 x 32 steps)")
     parser.add_argument("--sgd-unroll", type=int, default=1,
                         help="PPOConfig.sgd_unroll (default: %(default)s)")
+    parser.add_argument("--parts", default=",".join(PARTS), help="comma-separated programs "
+                        "to time (default: %(default)s); the shares need their parts")
     parser.add_argument("--out", default="benchmarks/reset.json")
     args = parser.parse_args(argv)
     for flag, value in (("--lanes", args.lanes), ("--calls", args.calls),
@@ -148,6 +164,9 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [mode for mode in modes if mode not in RESETS]
     if unknown or not modes:
         parser.error(f"--modes: got {args.modes!r}; choose from {', '.join(RESETS)}")
+    parts = tuple(dict.fromkeys(p.strip() for p in args.parts.split(",") if p.strip()))
+    if not parts or any(part not in PARTS for part in parts):
+        parser.error(f"--parts: got {args.parts!r}; choose from {', '.join(PARTS)}")
     for task in args.tasks:
         try:
             environments.check_env_name(task)
@@ -156,19 +175,18 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for task in args.tasks:
         rows.append(bench_task(task, args.lanes, args.calls, modes, args.episode_length,
-                               args.actors, args.sgd_unroll))
+                               args.actors, args.sgd_unroll, parts))
         row = rows[-1]
         for name, seconds in row["median_seconds"].items():
             print(f"{task} {name:>18}: {seconds * 1e3:8.1f} ms")
         for mode, shares in row["run_seconds"].items():
-            print(f"{task} {mode}: a 1M-step run {shares['iteration']:.1f} s = env "
-                  f"{shares['env']:.1f} + policy {shares['policy']:.1f} + learning "
-                  f"{shares['learn']:.1f}", flush=True)
-        if "random_over_rollout" in row:
-            print(f"{task}: random/rollout {row['random_over_rollout']['rollout']:.2f} "
-                  f"(rollout), {row['random_over_rollout']['iteration']:.2f} (iteration); a "
-                  f"1M-step run {row['run_seconds_saved_by_rollout']:.0f} s shorter with "
-                  "rollout resets", flush=True)
+            print(f"{task} {mode}: a 1M-step run: " + ", ".join(
+                f"{name} {seconds:.1f} s" for name, seconds in shares.items()), flush=True)
+        if "run_seconds_saved_by_rollout" in row:
+            print(f"{task}: random/rollout " + ", ".join(
+                f"{ratio:.2f} ({part})" for part, ratio in row["random_over_rollout"].items())
+                + f"; a 1M-step run {row['run_seconds_saved_by_rollout']:.0f} s shorter with "
+                "rollout resets", flush=True)
     report = {"device": jax.devices()[0].device_kind, "platform": jax.default_backend(),
               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
               "jax": jax.__version__, "rows": rows}

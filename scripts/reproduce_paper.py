@@ -513,13 +513,14 @@ class PreparedJob:
         self.names: list[list[str]] = []
         if job.kind != "random":
             if job.kind == "table1":
-                config = task_config(self.spec)
+                config = task_config(self.spec, sgd_unroll=args.sgd_unroll)
                 self.groups.append(Group(config, *lane_inputs(config, args.settings,
                                                               self.spec.seeds)))
                 self.names.append(args.settings)
             seed_keys = jnp.stack([jax.random.PRNGKey(seed) for seed in self.spec.seeds])
             for algorithm in job.algorithms:
-                self.groups.append(Group(task_config(self.spec, **ALGORITHMS[algorithm]),
+                self.groups.append(Group(task_config(self.spec, **ALGORITHMS[algorithm],
+                                                     sgd_unroll=args.sgd_unroll),
                                          seed_keys))
                 self.names.append([algorithm])
         self.compiling = runner.BackgroundCompile(
@@ -1329,6 +1330,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--compile-ahead", type=int, default=2,
                         help="jobs prepared while one runs; they compile in a thread one "
                         "at a time, in run order (default 2)")
+    parser.add_argument("--sgd-unroll", type=int, default=1,
+                        help="PPOConfig.sgd_unroll of the task programs: minibatch steps per "
+                        "pass of the compiled SGD loop, a speed knob (default 1)")
     parser.add_argument("--random-on", choices=("auto", "host", "device"), default="auto",
                         help="where the random-policy jobs run: 'host' on the host CPU in a "
                         "thread beside the task programs, 'device' in the job queue on the "
@@ -1400,6 +1404,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                      f"and --minibatch-size {args.minibatch_size}")
     if args.gpus is not None and args.gpus <= 0:
         parser.error("--gpus: must be positive")
+    if args.sgd_unroll < 1:
+        parser.error(f"--sgd-unroll: must be a positive integer, got {args.sgd_unroll}")
     if args.compile_ahead < 0:
         parser.error(f"--compile-ahead: must be 0 or more, got {args.compile_ahead}")
     for name in ("seeds", "steps", "num_envs", "random_episodes", "last_episodes",

@@ -523,6 +523,7 @@ def test_unknown_task_exits_2_naming_it(task, tmp_path, capsys):
     (["--reset-for", "brax/nope=rollout"], "--reset-for: unknown environment 'brax/nope'"),
     (["--episode-length-for", "brax/hopper=0"],
      "--episode-length-for: brax/hopper=0: must be positive"),
+    (["--sgd-unroll", "0"], "--sgd-unroll: must be a positive integer, got 0"),
 ])
 def test_bad_per_task_options_exit_2_naming_them(argv, message, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:

@@ -404,7 +404,21 @@ def test_bench_reset_times_only_the_modes_asked_for_at_the_time_limit_given(tmp_
     assert row["episode_length"] == 50
     assert (row["num_envs"], row["unroll_length"], row["sgd_unroll"]) == (128, 16, 4)
     assert set(row["median_seconds"]) == {"cached env", "cached rollout", "cached iteration"}
+    assert set(row["compile_seconds"]) == set(row["median_seconds"])
     assert set(row["run_seconds"]) == {"cached"} and "random_over_rollout" not in row
+
+
+def test_bench_reset_times_only_the_parts_asked_for(tmp_path, capsys):
+    out = tmp_path / "reset.json"
+    assert _script("bench_reset").main(["--tasks", "pendulum", "--lanes", "1", "--calls", "1",
+                                        "--modes", "random,rollout", "--parts", "iteration",
+                                        "--out", str(out)]) == 0
+    (row,) = json.loads(out.read_text())["rows"]
+    assert set(row["median_seconds"]) == {"random iteration", "rollout iteration"}
+    for shares in row["run_seconds"].values():  # no env or rollout part: no split
+        assert set(shares) == {"iteration"}
+    assert set(row["random_over_rollout"]) == {"iteration"}
+    assert "pendulum rollout: a 1M-step run: iteration " in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -413,6 +427,7 @@ def test_bench_reset_times_only_the_modes_asked_for_at_the_time_limit_given(tmp_
     (["--episode-length", "0"], "--episode-length: must be a positive integer, got 0"),
     (["--actors", "100"], "--actors: the horizon 2048 must divide by it, got 100"),
     (["--sgd-unroll", "0"], "--sgd-unroll: must be a positive integer, got 0"),
+    (["--parts", "env,sgd"], "--parts: got 'env,sgd'; choose from env, rollout, iteration"),
     (["--modes", "rollout,fresh"],
      "--modes: got 'rollout,fresh'; choose from random, rollout, cached"),
 ])
