@@ -568,7 +568,8 @@ class PreparedJob:
         # job before it (elapsed_seconds counts overlaps once).
         shared = {"wall_s": compile_s + time.perf_counter() - start,
                   "started_at": self.compiling.began_at, "ended_at": time.time(),
-                  "device": device_name(self.device)}
+                  "device": device_name(self.device),
+                  "xla_flags": os.environ.get("XLA_FLAGS", "")}
         if len(self.job.parts) > 1:
             shared["program"] = str(self.job)  # the parts' times are the whole program's
         return {part.cache_name: {"spec": job_spec(self.args, part), **parts[part.cache_name],
