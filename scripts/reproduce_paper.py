@@ -986,7 +986,8 @@ def write_table1(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
                      "runs": len(d["spec"]["settings"]) * len(d["spec"]["seeds"]),
                      # a program that also ran other jobs' lanes: its times are the whole's
                      "program": d.get("program"),
-                     "device": d["device"]} for t, d in tasks.items()}
+                     "device": d["device"],
+                     "random_device": d["random_job"].get("device")} for t, d in tasks.items()}
     degenerate = degenerate_tasks(per_task, random_scores)
     verdict = table1_verdict(scores, len(tasks), degenerate, normalized)
     any_task = next(iter(tasks.values()))
@@ -1088,8 +1089,10 @@ def _table1_markdown(result: dict[str, Any]) -> str:
                   "and the wall time above include them."]
     if result["missing_tasks"]:
         lines += ["", f"Missing tasks: {', '.join(result['missing_tasks'])}."]
+    random_devices = sorted({info.get("random_device") or "not recorded"
+                             for info in result["tasks"].values()})
     lines += ["", "Scores: " + result["definitions"]["score"] + ". Random: "
-              + result["definitions"]["random"] + ".", ""]
+              + result["definitions"]["random"] + f", run on {', '.join(random_devices)}.", ""]
     return "\n".join(lines)
 
 

@@ -406,6 +406,7 @@ def test_toy_table1_files(toy_out):
     markdown = (toy_out / "table1.md").read_text()
     assert "| setting | ours | paper |" in markdown and "-0.39" in markdown
     assert "random policy" in markdown and "Agreement with the paper" in markdown
+    assert "episodes, run on cpu: cpu." in markdown
     curves = json.loads((toy_out / "table1_curves.json").read_text())
     assert len(curves["pendulum"]["curves"]["clip_0.2"]) == 2
 
