@@ -66,7 +66,6 @@ of a staged Table 1, repeated with the returned results/ copied back until it sa
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import os
@@ -326,8 +325,8 @@ def random_policy_program(config: ppo_jax.PPOConfig, num_episodes: int) -> Any:
     return jax.jit(lambda key: run_episodes(env, act, key, num_episodes, length)["returns"])
 
 
-def device_name(device: Any = None) -> str:
-    device = device or jax.devices()[0]
+def device_name() -> str:
+    device = jax.devices()[0]
     return f"{device.platform}: {device.device_kind}"
 
 
@@ -500,14 +499,12 @@ class PreparedJob:
     """A job whose program builds and compiles in a thread (`BackgroundCompile`), so that it
     can overlap the jobs before it; with `after` (the job prepared before it), the compile
     begins once that one's has ended. `run()` waits for the compile, runs the program and
-    returns the job's parts' results, by cache name. With `device`, the program is built,
-    compiled and run on that device instead of the default one."""
+    returns the job's parts' results, by cache name."""
 
     RANDOM_KEY = 12345
 
-    def __init__(self, args: argparse.Namespace, job: Job, after: PreparedJob | None = None,
-                 device: Any = None):
-        self.args, self.job, self.device = args, job, device
+    def __init__(self, args: argparse.Namespace, job: Job, after: PreparedJob | None = None):
+        self.args, self.job = args, job
         self.spec = make_spec(args, job.task)
         self.groups: list[Group] = []
         self.names: list[list[str]] = []
@@ -526,26 +523,15 @@ class PreparedJob:
         self.compiling = runner.BackgroundCompile(
             self._lower, after=None if after is None else after.compiling)
 
-    def _on_device(self) -> Any:
-        """The device as the default one (jax's setting is per thread), or no change."""
-        return (contextlib.nullcontext() if self.device is None
-                else jax.default_device(self.device))
-
     def _lower(self) -> Any:
-        with self._on_device():
-            if self.job.kind == "random":
-                self.inputs = (jax.random.PRNGKey(self.RANDOM_KEY),)
-                program = random_policy_program(task_config(self.spec),
-                                                self.args.random_episodes)
-            else:
-                program, self.inputs = lanes_program(self.groups)
-            return program.lower(*self.inputs)
+        if self.job.kind == "random":
+            self.inputs = (jax.random.PRNGKey(self.RANDOM_KEY),)
+            program = random_policy_program(task_config(self.spec), self.args.random_episodes)
+        else:
+            program, self.inputs = lanes_program(self.groups)
+        return program.lower(*self.inputs)
 
     def run(self) -> dict[str, dict[str, Any]]:
-        with self._on_device():
-            return self._run()
-
-    def _run(self) -> dict[str, dict[str, Any]]:
         compiled, compile_s = self.compiling.result()
         start = time.perf_counter()
         outputs = compiled(*self.inputs)
@@ -568,7 +554,7 @@ class PreparedJob:
         # job before it (elapsed_seconds counts overlaps once).
         shared = {"wall_s": compile_s + time.perf_counter() - start,
                   "started_at": self.compiling.began_at, "ended_at": time.time(),
-                  "device": device_name(self.device),
+                  "device": device_name(),
                   "xla_flags": os.environ.get("XLA_FLAGS", "")}
         if len(self.job.parts) > 1:
             shared["program"] = str(self.job)  # the parts' times are the whole program's
@@ -638,10 +624,10 @@ def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
         current, estimate = pending.pop(0)
         fill(args.compile_ahead, estimate)  # these compile while `current` runs
         if host_jobs and host is None:  # once the first program has compiled
-            host = HostJobs(args, cache, host_jobs, after=current.compiling)
+            host = HostJobs(args, host_jobs, after=current.compiling)
         _finish(cache, current.job, current.run())
     if host_jobs and host is None:
-        host = HostJobs(args, cache, host_jobs)
+        host = HostJobs(args, host_jobs)
     if host is not None:
         host.join()
     return skipped
@@ -659,38 +645,64 @@ def _finish(cache: Cache, job: Job, parts: dict[str, dict[str, Any]]) -> None:
 
 
 class HostJobs:
-    """Random-policy jobs run one after another on the host CPU, in a thread beside the
-    accelerator's jobs (`--random-on host`). They are small programs of a few hundred
-    envs whose steps are latency-bound: on the accelerator they held it for 29 s between
-    the task programs of the whole Table 1 (H100, results/table1_rollout/raw/), time
-    the host's idle cores can take over. With `after` (the first task program's compile),
-    they begin once it has ended, so as not to slow it down while the accelerator waits.
-    `join()` waits for them and re-raises the thread's error."""
+    """Random-policy jobs run on the host CPU beside the accelerator's jobs
+    (`--random-on host`), in a child process of this script (`--jobs`) on the CPU backend,
+    pinned to a few of the host's cores (`host_cores`).
 
-    def __init__(self, args: argparse.Namespace, cache: Cache, jobs: list[Job],
+    They are small programs of a few hundred envs whose steps are latency-bound: on the
+    accelerator they held it for 29 s between the task programs of the whole Table 1 (H100,
+    results/table1_rollout/raw/). The child keeps their tracing off this process's GIL and
+    their XLA CPU threads off the cores that launch the accelerator's kernels and compile
+    the next programs. With `after` (the first task program's compile), the child starts
+    once that compile has ended, so as not to slow it while the accelerator waits. The
+    jobs are claimed here; `join()` waits for the child and raises if it failed."""
+
+    def __init__(self, args: argparse.Namespace, jobs: list[Job],
                  after: runner.BackgroundCompile | None = None):
+        self.jobs = [job for job in jobs if _claim(args, job)]
+        self.log = args.out / "logs" / "host_jobs.log"
+        self._code: int | None = None
         self._error: BaseException | None = None
+        argv = [sys.executable, str(pathlib.Path(__file__).resolve()), *args.argv,
+                "--workers", "0", "--random-on", "device", "--claim-dir", "",
+                "--jobs", ",".join(map(str, self.jobs))]
+        cores = host_cores()
 
         def work() -> None:
             if after is not None:
                 after.wait()
             try:
-                cpu = jax.devices("cpu")[0]
-                for job in jobs:
-                    if is_done(args, cache, job) or not _claim(args, job):
-                        continue  # another worker has it
-                    print(f"[{job}] compiling on the host CPU ...", flush=True)
-                    _finish(cache, job, PreparedJob(args, job, device=cpu).run())
+                self.log.parent.mkdir(parents=True, exist_ok=True)
+                with self.log.open("w") as log:
+                    print(f"{', '.join(map(str, self.jobs))}: on the host CPU (cores "
+                          f"{', '.join(map(str, sorted(cores)))}), log {self.log}", flush=True)
+                    child = subprocess.Popen(
+                        argv, env={**os.environ, "JAX_PLATFORMS": "cpu"}, stdout=log,
+                        stderr=subprocess.STDOUT,
+                        preexec_fn=lambda: os.sched_setaffinity(0, cores))
+                    self._code = child.wait()
             except BaseException as error:  # handed to join()
                 self._error = error
 
         self._thread = threading.Thread(target=work, name="ppo-jax-host-jobs")
-        self._thread.start()
+        if self.jobs:
+            self._thread.start()
 
     def join(self) -> None:
+        if not self.jobs:
+            return
         self._thread.join()
         if self._error is not None:
             raise self._error
+        if self._code != 0:
+            raise RuntimeError(f"the random-policy jobs on the host CPU exited {self._code}; "
+                               f"see {self.log}")
+
+
+def host_cores() -> set[int]:
+    """The cores of the host-CPU jobs: the last eighth of this process's (at least one)."""
+    cores = sorted(os.sched_getaffinity(0))
+    return set(cores[-max(1, len(cores) // 8):])
 
 
 def planned_jobs(args: argparse.Namespace, cache: Cache) -> list[Job]:
@@ -751,7 +763,7 @@ def _longest_first(args: argparse.Namespace, jobs: list[Job]) -> list[Job]:
 
 def _claim(args: argparse.Namespace, job: Job) -> bool:
     """Takes `job` for this worker (an exclusive claim file); True without --workers."""
-    if args.claim_dir is None:
+    if not args.claim_dir:
         return True
     try:
         os.close(os.open(pathlib.Path(args.claim_dir) / _slug(job.cache_name),
@@ -1338,10 +1350,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="PPOConfig.sgd_unroll of the task programs: minibatch steps per "
                         "pass of the compiled SGD loop, a speed knob (default 1)")
     parser.add_argument("--random-on", choices=("auto", "host", "device"), default="auto",
-                        help="where the random-policy jobs run: 'host' on the host CPU in a "
-                        "thread beside the task programs, 'device' in the job queue on the "
-                        "default device; 'auto' (default) is 'host' unless the default "
-                        "device is the CPU")
+                        help="where the random-policy jobs run: 'host' on the host CPU, in "
+                        "a child process on an eighth of the cores, beside the task "
+                        "programs; 'device' in the job queue on the default device; 'auto' "
+                        "(default) is 'host' unless the default device is the CPU")
     parser.add_argument("--dry-run", action="store_true",
                         help="print the plan and the GPU time estimate, run nothing")
     parser.add_argument("--workers", type=int, default=1, help="run the jobs in this many "

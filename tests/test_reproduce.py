@@ -457,16 +457,17 @@ def test_toy_rerun_reuses_the_finished_tasks(toy_out):
 
 
 def test_toy_random_jobs_on_the_host_thread_give_the_same_scores(toy_out, tmp_path):
-    # --random-on host: the random-policy jobs leave the queue for a thread of their own,
-    # which begins once the first task program has compiled. On this CPU the program and
-    # its device are the ones the queue would use, so the scores are the same.
+    # --random-on host: the random-policy jobs leave the queue for a child process on the
+    # CPU, which starts once the first task program has compiled. On this CPU the program
+    # and its device are the ones the queue would use, so the scores are the same.
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     result = subprocess.run([sys.executable, str(SCRIPT), "--toy", "--experiment", "table1",
                              "--tasks", "pendulum", "--random-on", "host", "--out",
                              str(tmp_path)], cwd=ROOT, env=env, capture_output=True,
                             text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
-    assert "[random:pendulum] compiling on the host CPU" in result.stdout
+    assert "random:pendulum: on the host CPU (cores " in result.stdout
+    assert "[random:pendulum] done" in (tmp_path / "logs" / "host_jobs.log").read_text()
     raw = {path.stem: json.loads(path.read_text()) for path in (tmp_path / "raw").glob("*")}
     program, random = raw["table1__pendulum"], raw["random__pendulum"]
     assert random["started_at"] >= program["started_at"] + program["compile_s"]
