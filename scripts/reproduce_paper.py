@@ -663,10 +663,10 @@ class HostJobs:
         self.log = args.out / "logs" / "host_jobs.log"
         self._code: int | None = None
         self._error: BaseException | None = None
+        cores = host_cores()
         argv = [sys.executable, str(pathlib.Path(__file__).resolve()), *args.argv,
                 "--workers", "0", "--random-on", "device", "--claim-dir", "",
-                "--jobs", ",".join(map(str, self.jobs))]
-        cores = host_cores()
+                "--jobs", ",".join(map(str, self.jobs)), "--cores", ",".join(map(str, cores))]
 
         def work() -> None:
             if after is not None:
@@ -678,8 +678,7 @@ class HostJobs:
                           f"{', '.join(map(str, sorted(cores)))}), log {self.log}", flush=True)
                     child = subprocess.Popen(
                         argv, env={**os.environ, "JAX_PLATFORMS": "cpu"}, stdout=log,
-                        stderr=subprocess.STDOUT,
-                        preexec_fn=lambda: os.sched_setaffinity(0, cores))
+                        stderr=subprocess.STDOUT)
                     self._code = child.wait()
             except BaseException as error:  # handed to join()
                 self._error = error
@@ -1366,6 +1365,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "one try, 4 workers on one H200 finished no job in 6 minutes, so "
                         "on one GPU use 1 worker until shown otherwise")
     parser.add_argument("--claim-dir", help=argparse.SUPPRESS)  # a worker's job claims
+    parser.add_argument("--cores", type=_list, help=argparse.SUPPRESS)  # a child's CPU cores
     parser.add_argument("--report-only", action="store_true", help="run nothing: write the "
                         "tables from the finished jobs in OUT/raw (and --resume dirs)")
     parser.add_argument("--jobs", type=_list, help=argparse.SUPPRESS)  # a worker's queue
@@ -1501,10 +1501,13 @@ def print_summary(table1: dict[str, Any] | None, compare: dict[str, Any] | None)
 def main(argv: list[str] | None = None) -> int:
     process_start = time.perf_counter()
     args = parse_args(argv)
+    if args.cores:  # a child on some of the host's cores: set before JAX sizes its threads
+        os.sched_setaffinity(0, {int(core) for core in args.cores})
     cache = Cache(args.out, args.resume, args.fresh)
     deadline = None if args.time_budget is None else time.time() + args.time_budget
     if args.jobs:  # a worker of --workers: run the given jobs, write no report
-        print(f"device {device_name()}", flush=True)
+        cores = f" on cores {sorted(os.sched_getaffinity(0))}" if args.cores else ""
+        print(f"device {device_name()}{cores}", flush=True)
         run_jobs(args, cache, [Job.parse(job) for job in args.jobs], deadline)
         return 0
     jobs = planned_jobs(args, cache)

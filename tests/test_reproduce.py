@@ -467,7 +467,10 @@ def test_toy_random_jobs_on_the_host_thread_give_the_same_scores(toy_out, tmp_pa
                             text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "random:pendulum: on the host CPU (cores " in result.stdout
-    assert "[random:pendulum] done" in (tmp_path / "logs" / "host_jobs.log").read_text()
+    log = (tmp_path / "logs" / "host_jobs.log").read_text()
+    assert "[random:pendulum] done" in log
+    assert f"device cpu: cpu on cores {sorted(repro.host_cores())}" in log
+    assert "fork" not in result.stdout + result.stderr + log  # no fork of a threaded process
     raw = {path.stem: json.loads(path.read_text()) for path in (tmp_path / "raw").glob("*")}
     program, random = raw["table1__pendulum"], raw["random__pendulum"]
     assert random["started_at"] >= program["started_at"] + program["compile_s"]
