@@ -146,8 +146,17 @@ RATE_REFERENCE_ENVS = 2112
 DEFAULT_BACKENDS = {task: max(rates, key=rates.get) for task, rates in RAW_ENV_RATES.items()}
 # Gym's v1 time limits: 1000 steps, except Reacher's 50 (Brax's reacher defaults to 1000).
 DEFAULT_EPISODE_LENGTHS = {"brax/reacher": 50}
+# Seconds to compile a task's Table 1 program alone on an H100 with the GPU idle
+# (results/gpu_log_2026-12-13.txt). The first program's compile is time the GPU waits, so
+# the quickest-compiling task runs first (`planned_jobs`); the rest compile behind it.
+COMPILE_S_H100 = {
+    "brax/halfcheetah": 29.1, "brax/hopper": 29.6, "brax/inverted_double_pendulum": 29.8,
+    "brax/inverted_pendulum": 22.4, "brax/reacher": 30.0, "brax/swimmer": 30.6,
+    "brax/walker2d": 30.0,
+}
 # Assumptions of the time estimate (not measured): one vmapped SGD step of the 64-64 nets,
-# one compile of the whole run, one compile of the random-policy rollout.
+# one compile of the whole run where COMPILE_S_H100 has none, one compile of the
+# random-policy rollout.
 EST_SGD_STEP_S = 2.5e-4
 EST_COMPILE_S = 40.0
 EST_RANDOM_COMPILE_S = 15.0
@@ -492,7 +501,8 @@ def estimate_seconds(args: argparse.Namespace, job: Job) -> float | None:
     iterations = max(1, math.ceil(spec.steps / spec.horizon))
     batch_envs = max(lanes * spec.num_envs, RATE_REFERENCE_ENVS)
     seconds = iterations * (spec.horizon // spec.num_envs) * batch_envs / rate
-    return seconds + iterations * sgd_steps * EST_SGD_STEP_S + EST_COMPILE_S
+    compile_s = COMPILE_S_H100.get(spec.task, EST_COMPILE_S)
+    return seconds + iterations * sgd_steps * EST_SGD_STEP_S + compile_s
 
 
 class PreparedJob:
@@ -735,7 +745,19 @@ def planned_jobs(args: argparse.Namespace, cache: Cache) -> list[Job]:
             later.append(Job("compare", task, "+".join(missing)))
         else:
             later += [Job("compare", task, algorithm) for algorithm in missing]
-    return jobs + later
+    return _quickest_compile_first(jobs) + later
+
+
+def _quickest_compile_first(jobs: list[Job]) -> list[Job]:
+    """The jobs with the task whose program compiles quickest (COMPILE_S_H100) moved to the
+    front, so that the GPU waits the least for the first compile; the rest keep their
+    order. Unchanged where no task has a measured compile time."""
+    timed = [job.task for job in jobs if job.kind == "table1" and job.task in COMPILE_S_H100]
+    if not timed:
+        return jobs
+    first = min(timed, key=COMPILE_S_H100.__getitem__)
+    return ([job for job in jobs if job.task == first]
+            + [job for job in jobs if job.task != first])
 
 
 def assign_workers(args: argparse.Namespace, jobs: list[Job], workers: int
@@ -1462,7 +1484,8 @@ def print_estimate(args: argparse.Namespace, jobs: list[Job]) -> float:
         print("  (the random-policy jobs run on the host CPU beside it: --random-on)")
     if args.compile_ahead and len(jobs) > 1:
         # Every compile but the first overlaps the job running before it.
-        hidden = sum(EST_RANDOM_COMPILE_S if job.kind == "random" else EST_COMPILE_S
+        hidden = sum(EST_RANDOM_COMPILE_S if job.kind == "random"
+                     else COMPILE_S_H100.get(job.task, EST_COMPILE_S)
                      for job in estimated if job is not jobs[0])
         print(f"{'  of which compiles hidden behind earlier jobs (--compile-ahead)':<75} "
               f"{hidden:>8.0f}  (~{(total - hidden) / 60:.1f} min left)")
@@ -1474,8 +1497,8 @@ def print_estimate(args: argparse.Namespace, jobs: list[Job]) -> float:
         print(f"{f'longest of {len(queues)} workers (if each had its own GPU)':<75} "
               f"{longest:>8.0f}  "
               f"(~{longest / 60:.1f} min)")
-    print(f"(env rates of issue 4 at 2112 envs; assumed: SGD step {EST_SGD_STEP_S * 1e3:.2f} ms,"
-          f" compile {EST_COMPILE_S:.0f} s)")
+    print(f"(env rates of issue 4 at 2112 envs; compiles as measured alone on an H100, else "
+          f"{EST_COMPILE_S:.0f} s; assumed: SGD step {EST_SGD_STEP_S * 1e3:.2f} ms)")
     return total
 
 

@@ -314,6 +314,19 @@ def test_finished_table1_leaves_one_comparison_program_per_task(tmp_path):
         "table1:brax/reacher", "compare:brax/reacher:vanilla_pg", "compare:brax/reacher:a2c"]
 
 
+def test_the_quickest_compiling_task_runs_first_and_the_rest_keep_their_order(tmp_path):
+    args = repro.parse_args(["--out", str(tmp_path), "--experiment", "table1"])
+    jobs = [str(job) for job in repro.planned_jobs(args, repro.Cache(tmp_path, [], False))]
+    first = min(repro.PAPER_TASKS, key=repro.COMPILE_S_H100.__getitem__)
+    assert first == "brax/inverted_pendulum"
+    assert jobs[:2] == [f"table1:{first}", f"random:{first}"]
+    rest = [task for task in repro.PAPER_TASKS if task != first]
+    assert jobs[2::2] == [f"table1:{task}" for task in rest]
+    toy = repro.parse_args(["--toy", "--out", str(tmp_path), "--experiment", "table1"])
+    assert [job.task for job in repro.planned_jobs(toy, repro.Cache(tmp_path, [], False))
+            ][::2] == list(repro.TOY_TASKS)  # no measured compile: the given order
+
+
 def test_reset_mode_is_part_of_the_spec_and_old_results_mean_random(tmp_path):
     def spec(*flags):
         args = repro.parse_args(["--out", str(tmp_path), "--tasks", "brax/hopper", *flags])
