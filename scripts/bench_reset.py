@@ -15,7 +15,8 @@ are medians:
 So `rollout - env` is what the policy adds to acting and `iteration - rollout` the learning
 half; each share is also given per 1M-step run. `random` computes an env.reset for every env
 at every step (a fresh start for each episode); `rollout` one per env slot per iteration;
-`cached` none.
+`cached` none. `--parts` times only some of the three programs, and `--actors` /
+`--sgd-unroll` time variants of the preset (each in its own process: compare with care).
 
     python scripts/bench_reset.py --lanes 4 --out benchmarks/reset_cpu.json      # CPU
     python scripts/bench_reset.py --out benchmarks/reset_gpu.json                 # GPU: 33 lanes

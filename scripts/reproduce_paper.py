@@ -659,13 +659,14 @@ class HostJobs:
     (`--random-on host`), in a child process of this script (`--jobs`) on the CPU backend,
     pinned to a few of the host's cores (`host_cores`).
 
-    They are small programs of a few hundred envs whose steps are latency-bound: on the
-    accelerator they held it for 29 s between the task programs of the whole Table 1 (H100,
-    results/table1_rollout/raw/). The child keeps their tracing off this process's GIL and
-    their XLA CPU threads off the cores that launch the accelerator's kernels and compile
-    the next programs. With `after` (the first task program's compile), the child starts
-    once that compile has ended, so as not to slow it while the accelerator waits. The
-    jobs are claimed here; `join()` waits for the child and raises if it failed."""
+    They are small programs (one env slot per episode, `--random-episodes` of them) whose
+    steps are latency-bound: on the accelerator they held it for 29 s between the task
+    programs of the whole Table 1 (H100, results/table1_rollout/raw/). The child keeps
+    their tracing off this process's GIL and their XLA CPU threads off the cores that
+    launch the accelerator's kernels and compile the next programs. With `after` (the
+    first task program's compile), the child starts once that compile has ended, so as not
+    to slow it while the accelerator waits. The jobs are claimed here; `join()` waits for
+    the child and raises if it failed."""
 
     def __init__(self, args: argparse.Namespace, jobs: list[Job],
                  after: runner.BackgroundCompile | None = None):
