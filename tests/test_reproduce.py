@@ -469,7 +469,7 @@ def test_toy_rerun_reuses_the_finished_tasks(toy_out):
     assert after["per_task"] == before["per_task"]
 
 
-def test_toy_random_jobs_on_the_host_thread_give_the_same_scores(toy_out, tmp_path):
+def test_toy_random_jobs_in_the_host_child_give_the_same_scores(toy_out, tmp_path):
     # --random-on host: the random-policy jobs leave the queue for a child process on the
     # CPU, which starts once the first task program has compiled. On this CPU the program
     # and its device are the ones the queue would use, so the scores are the same.
