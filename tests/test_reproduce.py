@@ -492,6 +492,15 @@ def test_toy_random_jobs_in_the_host_child_give_the_same_scores(toy_out, tmp_pat
     assert random["returns"] == before["returns"]
 
 
+def test_host_jobs_that_fail_raise_naming_their_log(tmp_path, monkeypatch):
+    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    args = repro.parse_args(["--toy", "--experiment", "table1", "--out", str(tmp_path)])
+    host = repro.HostJobs(args, [repro.Job("random", "no_such_task")])
+    with pytest.raises(RuntimeError, match=r"host CPU exited [1-9]\d*; see .*host_jobs\.log"):
+        host.join()
+    assert "no_such_task" in (tmp_path / "logs" / "host_jobs.log").read_text()
+
+
 def test_toy_workers_run_only_the_missing_jobs(toy_out, tmp_path):
     # Table 1 is reused from toy_out; the random policy with 4 episodes is a new job, which
     # runs in a child process; the parent then writes the tables.
