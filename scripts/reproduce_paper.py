@@ -591,7 +591,6 @@ def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
     queue = [job for job in jobs if not is_done(args, cache, job)]
     host_jobs = [job for job in queue if job.kind == "random"] if random_on_host(args) else []
     queue = [job for job in queue if job not in host_jobs]
-    host: HostJobs | None = None
     last: list[PreparedJob] = []  # the job prepared last: the next one compiles after it
 
     def take(ahead_s: float) -> tuple[PreparedJob, float] | None:
@@ -627,31 +626,24 @@ def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
                 return
             pending.append(taken)
 
+    fill(1, 0.0)  # the first job compiling: the host jobs start once it has compiled
+    host = HostJobs(args, host_jobs, after=pending[0][0].compiling if pending else None)
     while True:
         fill(1, 0.0)  # nothing compiled ahead (--compile-ahead 0): the next job, now
         if not pending:
             break
         current, estimate = pending.pop(0)
         fill(args.compile_ahead, estimate)  # these compile while `current` runs
-        if host_jobs and host is None:  # once the first program has compiled
-            host = HostJobs(args, host_jobs, after=current.compiling)
-        _finish(cache, current.job, current.run())
-    if host_jobs and host is None:
-        host = HostJobs(args, host_jobs)
-    if host is not None:
-        host.join()
+        parts = current.run()
+        for name, part in parts.items():
+            cache.save(name, part)
+        data = next(iter(parts.values()))
+        timing = (f"compile {data['compile_s']:.1f} s, run {data['run_s']:.1f} s, "
+                  f"{data['sps'] / 1e3:.0f}k env steps/s" if "sps" in data
+                  else f"score {data['score']:.1f}")
+        print(f"[{current.job}] done: {timing}", flush=True)
+    host.join()
     return skipped
-
-
-def _finish(cache: Cache, job: Job, parts: dict[str, dict[str, Any]]) -> None:
-    """Saves a job's results and prints its line."""
-    for name, part in parts.items():
-        cache.save(name, part)
-    data = next(iter(parts.values()))
-    timing = (f"compile {data['compile_s']:.1f} s, run {data['run_s']:.1f} s, "
-              f"{data['sps'] / 1e3:.0f}k env steps/s" if "sps" in data
-              else f"score {data['score']:.1f}")
-    print(f"[{job}] done: {timing}", flush=True)
 
 
 class HostJobs:
@@ -675,9 +667,8 @@ class HostJobs:
         self._code: int | None = None
         self._error: BaseException | None = None
         cores = host_cores()
-        argv = [sys.executable, str(pathlib.Path(__file__).resolve()), *args.argv,
-                "--workers", "0", "--random-on", "device", "--claim-dir", "",
-                "--jobs", ",".join(map(str, self.jobs)), "--cores", ",".join(map(str, cores))]
+        argv = _child_command(args, ",".join(map(str, self.jobs)), "--random-on", "device",
+                              "--claim-dir", "", "--cores", ",".join(map(str, cores)))
 
         def work() -> None:
             if after is not None:
@@ -707,6 +698,13 @@ class HostJobs:
         if self._code != 0:
             raise RuntimeError(f"the random-policy jobs on the host CPU exited {self._code}; "
                                f"see {self.log}")
+
+
+def _child_command(args: argparse.Namespace, jobs: str, *flags: str) -> list[str]:
+    """This script's command line again, for a child process that runs `jobs` (comma-
+    separated) and writes no report; `flags` come last, so they override the parent's."""
+    return [sys.executable, str(pathlib.Path(__file__).resolve()), *args.argv,
+            "--workers", "0", "--jobs", jobs, *flags]
 
 
 def host_cores() -> set[int]:
@@ -823,8 +821,7 @@ def run_workers(args: argparse.Namespace, cache: Cache, jobs: list[Job]) -> None
     queue = ",".join(map(str, _longest_first(args, todo)))
     children = []
     for index in range(workers):
-        argv = [sys.executable, str(pathlib.Path(__file__).resolve()), *args.argv,
-                "--workers", "0", "--jobs", queue, "--claim-dir", str(claims)]
+        argv = _child_command(args, queue, "--claim-dir", str(claims))
         extra = worker_environment(index, args.workers, gpus)
         log = (logs / f"worker{index}.log").open("w")
         print(f"worker {index} on GPU {extra['CUDA_VISIBLE_DEVICES']}: takes jobs from "
