@@ -489,7 +489,7 @@ def estimate_seconds(args: argparse.Namespace, job: Job) -> float | None:
         return None
     if job.kind == "random":
         length = spec.episode_length or 1000
-        return length * RATE_REFERENCE_ENVS / rate + EST_RANDOM_COMPILE_S
+        return length * RATE_REFERENCE_ENVS / rate + compile_estimate(job)
     lanes = sgd_steps = 0  # over the program's groups, whose SGD phases run one after another
     if job.kind == "table1":
         lanes += len(args.settings) * len(spec.seeds)
@@ -501,8 +501,15 @@ def estimate_seconds(args: argparse.Namespace, job: Job) -> float | None:
     iterations = max(1, math.ceil(spec.steps / spec.horizon))
     batch_envs = max(lanes * spec.num_envs, RATE_REFERENCE_ENVS)
     seconds = iterations * (spec.horizon // spec.num_envs) * batch_envs / rate
-    compile_s = COMPILE_S_H100.get(spec.task, EST_COMPILE_S)
-    return seconds + iterations * sgd_steps * EST_SGD_STEP_S + compile_s
+    return seconds + iterations * sgd_steps * EST_SGD_STEP_S + compile_estimate(job)
+
+
+def compile_estimate(job: Job) -> float:
+    """The seconds of a job's compile in `estimate_seconds`: measured alone on an H100 for
+    a task's program (COMPILE_S_H100), else assumed."""
+    if job.kind == "random":
+        return EST_RANDOM_COMPILE_S
+    return COMPILE_S_H100.get(job.task, EST_COMPILE_S)
 
 
 class PreparedJob:
@@ -1482,9 +1489,7 @@ def print_estimate(args: argparse.Namespace, jobs: list[Job]) -> float:
         print("  (the random-policy jobs run on the host CPU beside it: --random-on)")
     if args.compile_ahead and len(jobs) > 1:
         # Every compile but the first overlaps the job running before it.
-        hidden = sum(EST_RANDOM_COMPILE_S if job.kind == "random"
-                     else COMPILE_S_H100.get(job.task, EST_COMPILE_S)
-                     for job in estimated if job is not jobs[0])
+        hidden = sum(compile_estimate(job) for job in estimated if job is not jobs[0])
         print(f"{'  of which compiles hidden behind earlier jobs (--compile-ahead)':<75} "
               f"{hidden:>8.0f}  (~{(total - hidden) / 60:.1f} min left)")
     if args.workers > 1:
