@@ -43,6 +43,7 @@ DEFAULT_TASKS = ("brax/inverted_double_pendulum?backend=mjx",
 
 
 PARTS = ("env", "rollout", "iteration")
+HORIZON = ppo_jax.make_config("paper_brax").batch_size  # steps per iteration of one run
 
 
 def _programs(config: ppo_jax.PPOConfig, lanes: int):
@@ -80,8 +81,7 @@ def bench_task(task: str, lanes: int, calls: int, modes: tuple[str, ...] = RESET
     if episode_length is not None:
         overrides["episode_length"] = episode_length
     if actors is not None:  # the same 2,048-step horizon, split over more or fewer actors
-        horizon = ppo_jax.make_config("paper_brax").batch_size
-        overrides.update(num_envs=actors, unroll_length=horizon // actors)
+        overrides.update(num_envs=actors, unroll_length=HORIZON // actors)
     for mode in modes:
         config = ppo_jax.make_config("paper_brax", env=task, reset=mode, **overrides)
         states, fns = _programs(config, lanes)
@@ -158,9 +158,8 @@ def main(argv: list[str] | None = None) -> int:
                         ("--sgd-unroll", args.sgd_unroll)):
         if value is not None and value < 1:
             parser.error(f"{flag}: must be a positive integer, got {value}")
-    horizon = ppo_jax.make_config("paper_brax").batch_size
-    if args.actors is not None and horizon % args.actors:
-        parser.error(f"--actors: the horizon {horizon} must divide by it, got {args.actors}")
+    if args.actors is not None and HORIZON % args.actors:
+        parser.error(f"--actors: the horizon {HORIZON} must divide by it, got {args.actors}")
     modes = tuple(dict.fromkeys(m.strip() for m in args.modes.split(",") if m.strip()))
     unknown = [mode for mode in modes if mode not in RESETS]
     if unknown or not modes:
