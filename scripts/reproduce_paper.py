@@ -154,10 +154,12 @@ COMPILE_S_H100 = {
     "brax/inverted_pendulum": 22.4, "brax/reacher": 30.0, "brax/swimmer": 30.6,
     "brax/walker2d": 30.0,
 }
-# Assumptions of the time estimate (not measured): one vmapped SGD step of the 64-64 nets,
-# one compile of the whole run where COMPILE_S_H100 has none, one compile of the
-# random-policy rollout.
-EST_SGD_STEP_S = 2.5e-4
+# One vmapped SGD step of the 64-64 nets at Table 1's shape (33 lanes), GAE included: the
+# learning share of a 1M-step run over its 156,480 SGD steps, 7.8-15.2 s on the H100
+# profile of 2026-12-14 (benchmarks/table1_profile_h100.json), so 50-97 us; hopper's middle
+# value. Assumptions (not measured): one compile of the whole run where COMPILE_S_H100 has
+# none, one compile of the random-policy rollout.
+EST_SGD_STEP_S = 7e-5
 EST_COMPILE_S = 40.0
 EST_RANDOM_COMPILE_S = 15.0
 
@@ -481,7 +483,8 @@ def estimate_seconds(args: argparse.Namespace, job: Job) -> float | None:
 
     Env stepping is taken as latency-bound below the 2112 envs of the measured rates (a
     vmapped step of fewer envs takes as long), plus the sequential SGD steps and the
-    compile; the SGD-step and compile costs are assumptions, not measurements.
+    compile; the SGD-step cost is from the H100 profile, the fallback compile costs are
+    assumptions.
     """
     spec = make_spec(args, job.task)
     rate = RAW_ENV_RATES.get(spec.task, {}).get(spec.backend or "generalized")
@@ -1501,7 +1504,7 @@ def print_estimate(args: argparse.Namespace, jobs: list[Job]) -> float:
               f"{longest:>8.0f}  "
               f"(~{longest / 60:.1f} min)")
     print(f"(env rates of issue 4 at 2112 envs; compiles as measured alone on an H100, else "
-          f"{EST_COMPILE_S:.0f} s; assumed: SGD step {EST_SGD_STEP_S * 1e3:.2f} ms)")
+          f"{EST_COMPILE_S:.0f} s; SGD step {EST_SGD_STEP_S * 1e6:.0f} us, from the H100 profile)")
     return total
 
 
