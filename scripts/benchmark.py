@@ -38,6 +38,7 @@ import dataclasses
 import datetime
 import functools
 import json
+import math
 import os
 import platform
 import subprocess
@@ -329,7 +330,9 @@ def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) ->
             ours_init_s=r["init_s"],
             ours_first_call_s=r["first_call_s"], ours_iterations=r["iterations"],
             ours_first_iter_s=r["first_done"] - launched,
-            ours_train_return=r["episode_return"],
+            # None where no episode ended in the timed iterations (the mean is NaN)
+            ours_train_return=(r["episode_return"] if math.isfinite(r["episode_return"])
+                               else None),
             steps_per_iteration=config.batch_size, reset=config.reset)
     _log(f"ours {row.name}: {r['sps']:,.0f} steps/s, compile {r['compile_s']:.1f} s, "
          f"first iteration {r['first_done'] - launched:.1f} s after launch")
