@@ -66,6 +66,7 @@ of a staged Table 1, repeated with the returned results/ copied back until it sa
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -515,6 +516,29 @@ def compile_estimate(job: Job) -> float:
     return COMPILE_S_H100.get(job.task, EST_COMPILE_S)
 
 
+def tracing_device(target: jax.Device) -> jax.Device | None:
+    """The device on which a program's env is built and traced for `target`: the host CPU
+    where `target` is an accelerator (None where it is the CPU or no CPU backend is up).
+
+    A program's constants (the env's model arrays) are read back to the host while it is
+    lowered. Read back from an accelerator that runs the previous job's program, they
+    wait until that program ends: in the whole Table 1 on an H100 (2026-12-14,
+    results/table1_rollout/raw/) each compile behind a running program ended 8-10 s after
+    that program had, about 50 s of an idle GPU over six jobs. Read from the host, they
+    do not wait."""
+    if target.platform == "cpu":
+        return None
+    try:
+        return jax.devices("cpu")[0]
+    except RuntimeError:
+        return None
+
+
+def constants_on(device: jax.Device | None) -> contextlib.AbstractContextManager:
+    """`jax.default_device(device)`, or nothing for None."""
+    return contextlib.nullcontext() if device is None else jax.default_device(device)
+
+
 class PreparedJob:
     """A job whose program builds and compiles in a thread (`BackgroundCompile`), so that it
     can overlap the jobs before it; with `after` (the job prepared before it), the compile
@@ -544,12 +568,18 @@ class PreparedJob:
             self._lower, after=None if after is None else after.compiling)
 
     def _lower(self) -> Any:
+        target = jax.devices()[0]
         if self.job.kind == "random":
-            self.inputs = (jax.random.PRNGKey(self.RANDOM_KEY),)
-            program = random_policy_program(task_config(self.spec), self.args.random_episodes)
-        else:
-            program, self.inputs = lanes_program(self.groups)
-        return program.lower(*self.inputs)
+            inputs: Any = (jax.random.PRNGKey(self.RANDOM_KEY),)
+        with constants_on(tracing_device(target)):
+            if self.job.kind == "random":
+                program = random_policy_program(task_config(self.spec),
+                                                self.args.random_episodes)
+            else:
+                program, inputs = lanes_program(self.groups)
+            # Committed to the target, so the program runs there whatever the default.
+            self.inputs = jax.device_put(inputs, target)
+            return program.lower(*self.inputs)
 
     def run(self) -> dict[str, dict[str, Any]]:
         compiled, compile_s = self.compiling.result()

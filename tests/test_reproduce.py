@@ -633,3 +633,57 @@ def test_figure3_leaves_spare_panels_empty(tmp_path):
     path = tmp_path / "figure3.png"
     repro.plot_figure3(curves, {task: 0.0 for task in curves}, path)
     assert path.stat().st_size > 0
+
+
+TRACING_DRIVER = """
+import json, sys
+import jax, numpy as np
+from jax._src import array as jax_array
+sys.path.insert(0, sys.argv[1])
+import reproduce_paper as repro
+
+target, host = jax.devices()
+reads = []  # the devices of the arrays read back to the host
+value = jax_array.ArrayImpl._value
+jax_array.ArrayImpl._value = property(lambda a: (reads.append(a.devices()), value.fget(a))[1])
+
+def prepare(kind, with_host):
+    repro.tracing_device = (lambda t: host) if with_host else (lambda t: None)
+    args = repro.parse_args(["--toy", "--experiment", "table1", "--tasks",
+                             "brax/inverted_pendulum", "--out", sys.argv[2]])
+    reads.clear()
+    job = repro.PreparedJob(args, repro.Job(kind, "brax/inverted_pendulum"))
+    job.compiling.wait()
+    read = {"target": sum(target in d for d in reads), "host": sum(host in d for d in reads)}
+    return job, read
+
+result = {}
+for with_host in (False, True):
+    _, result[f"table1 reads, host {with_host}"] = prepare("table1", with_host)
+    job, result[f"random reads, host {with_host}"] = prepare("random", with_host)
+    compiled, _ = job.compiling.result()
+    out = compiled(*job.inputs)
+    result[f"random returns, host {with_host}"] = np.asarray(out).tolist()
+    result[f"random on target, host {with_host}"] = out.devices() == {target}
+print("RESULT " + json.dumps(result))
+"""
+
+
+def test_programs_are_traced_without_reading_back_from_the_target_device(tmp_path):
+    # Two CPU devices stand in for the accelerator (the first) and the host (the second).
+    # A program's constants read back from a busy accelerator wait for its running program
+    # (tracing_device): with the host as the tracing device none is read from the target,
+    # and the program still runs on the target with the same results.
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    proc = subprocess.run([sys.executable, "-c", TRACING_DRIVER, str(ROOT / "scripts"),
+                           str(tmp_path / "out")],
+                          env={**os.environ, "XLA_FLAGS": flags.strip()},
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = next(line for line in proc.stdout.splitlines() if line.startswith("RESULT "))
+    r = json.loads(line[len("RESULT "):])
+    for kind in ("table1", "random"):
+        assert r[f"{kind} reads, host False"]["target"] > 0, r  # the check can see reads
+        assert r[f"{kind} reads, host True"]["target"] == 0, r
+    assert r["random on target, host True"] and r["random on target, host False"]
+    assert r["random returns, host True"] == r["random returns, host False"]

@@ -98,11 +98,32 @@ def make_base_env(name: str, backend: str | None = None) -> Env:
     if base.startswith(BRAX_PREFIX):
         brax_name = base[len(BRAX_PREFIX):]
         if brax_name in BRAX_REPLACED_BY_OURS:
-            return own_envs.make(BRAX_REPLACED_BY_OURS[brax_name], **options)
+            return _on_default_device(own_envs.make(BRAX_REPLACED_BY_OURS[brax_name],
+                                                    **options))
         from brax import envs as brax_envs
 
-        return brax_envs.get_environment(brax_name, **options)
+        return _on_default_device(brax_envs.get_environment(brax_name, **options))
     return own_envs.make(base, **options)
+
+
+def _on_default_device(env: Env) -> Env:
+    """The env with its arrays (the model, starting poses) on the default device where one
+    is set (`jax.default_device`); the env unchanged where none is.
+
+    MJX's `put_model`, which Brax calls for every model, places it on `jax.devices()[0]`
+    whatever the default device is; a program traced under `jax.default_device(cpu)` would
+    otherwise read those arrays back from the accelerator (scripts/reproduce_paper.py,
+    `tracing_device`)."""
+    device = jax.config.jax_default_device
+    if device is None:
+        return env
+    if isinstance(device, str):  # the config also takes a platform name
+        device = jax.devices(device)[0]
+    for name, value in vars(env).items():
+        arrays = [x for x in jax.tree.leaves(value) if isinstance(x, jax.Array)]
+        if any(x.devices() != {device} for x in arrays):
+            setattr(env, name, jax.device_put(value, device))
+    return env
 
 
 def default_episode_length(env: Env) -> int:
