@@ -521,11 +521,11 @@ def tracing_device(target: jax.Device) -> jax.Device | None:
     where `target` is an accelerator (None where it is the CPU or no CPU backend is up).
 
     A program's constants (the env's model arrays) are read back to the host while it is
-    lowered. Read back from an accelerator that runs the previous job's program, they
-    wait until that program ends: in the whole Table 1 on an H100 (2026-12-14,
-    results/table1_rollout/raw/) each compile behind a running program ended 8-10 s after
-    that program had, about 50 s of an idle GPU over six jobs. Read from the host, they
-    do not wait."""
+    lowered. In the whole Table 1 on an H100 (2026-12-14, results/table1_rollout/raw/) each
+    compile behind a running program ended 7.7-10.6 s after that program had, 52 s of an
+    idle GPU over six jobs; we think those reads, from an accelerator busy with the
+    previous job's program, waited for it (not profiled on the GPU). Read from the host,
+    they cannot wait on the accelerator."""
     if target.platform == "cpu":
         return None
     try:

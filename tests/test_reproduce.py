@@ -654,12 +654,17 @@ def prepare(kind, with_host):
     reads.clear()
     job = repro.PreparedJob(args, repro.Job(kind, "brax/inverted_pendulum"))
     job.compiling.wait()
-    read = {"target": sum(target in d for d in reads), "host": sum(host in d for d in reads)}
-    return job, read
+    return job, sum(target in d for d in reads)
+
+def on_target(compiled):
+    return all(s.device_set == {target} for s in jax.tree.leaves(compiled.input_shardings))
 
 result = {}
 for with_host in (False, True):
-    _, result[f"table1 reads, host {with_host}"] = prepare("table1", with_host)
+    job, result[f"table1 reads, host {with_host}"] = prepare("table1", with_host)
+    result[f"table1 on target, host {with_host}"] = on_target(job.compiling.result()[0])
+    result[f"table1 scores, host {with_host}"] = {
+        name: (part["scores"], part["curves"]) for name, part in job.run().items()}
     job, result[f"random reads, host {with_host}"] = prepare("random", with_host)
     compiled, _ = job.compiling.result()
     out = compiled(*job.inputs)
@@ -683,7 +688,8 @@ def test_programs_are_traced_without_reading_back_from_the_target_device(tmp_pat
     line = next(line for line in proc.stdout.splitlines() if line.startswith("RESULT "))
     r = json.loads(line[len("RESULT "):])
     for kind in ("table1", "random"):
-        assert r[f"{kind} reads, host False"]["target"] > 0, r  # the check can see reads
-        assert r[f"{kind} reads, host True"]["target"] == 0, r
-    assert r["random on target, host True"] and r["random on target, host False"]
+        assert r[f"{kind} reads, host False"] > 0, r  # the check sees reads
+        assert r[f"{kind} reads, host True"] == 0, r
+        assert r[f"{kind} on target, host True"] and r[f"{kind} on target, host False"], r
     assert r["random returns, host True"] == r["random returns, host False"]
+    assert r["table1 scores, host True"] == r["table1 scores, host False"]

@@ -120,7 +120,9 @@ def _on_default_device(env: Env) -> Env:
     if isinstance(device, str):  # the config also takes a platform name
         device = jax.devices(device)[0]
     for name, value in vars(env).items():
-        arrays = [x for x in jax.tree.leaves(value) if isinstance(x, jax.Array)]
+        # Concrete arrays only: an env built inside a trace holds tracers, on no device.
+        arrays = [x for x in jax.tree.leaves(value)
+                  if isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer)]
         if any(x.devices() != {device} for x in arrays):
             setattr(env, name, jax.device_put(value, device))
     return env
