@@ -650,9 +650,9 @@ jax_array.ArrayImpl._value = property(lambda a: (reads.append(a.devices()), valu
 def prepare(kind, with_host):
     repro.tracing_device = (lambda t: host) if with_host else (lambda t: None)
     args = repro.parse_args(["--toy", "--experiment", "table1", "--tasks",
-                             "brax/inverted_pendulum", "--out", sys.argv[2]])
+                             sys.argv[3], "--out", sys.argv[2]])
     reads.clear()
-    job = repro.PreparedJob(args, repro.Job(kind, "brax/inverted_pendulum"))
+    job = repro.PreparedJob(args, repro.Job(kind, sys.argv[3]))
     job.compiling.wait()
     return job, sum(target in d for d in reads)
 
@@ -674,14 +674,15 @@ print("RESULT " + json.dumps(result))
 """
 
 
-def test_programs_are_traced_without_reading_back_from_the_target_device(tmp_path):
+@pytest.mark.parametrize("task", ["brax/inverted_pendulum", "brax/hopper"])  # mjx, generalized
+def test_programs_are_traced_without_reading_back_from_the_target_device(task, tmp_path):
     # Two CPU devices stand in for the accelerator (the first) and the host (the second).
     # A program's constants read back from a busy accelerator wait for its running program
     # (tracing_device): with the host as the tracing device none is read from the target,
     # and the program still runs on the target with the same results.
     flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     proc = subprocess.run([sys.executable, "-c", TRACING_DRIVER, str(ROOT / "scripts"),
-                           str(tmp_path / "out")],
+                           str(tmp_path / "out"), task],
                           env={**os.environ, "XLA_FLAGS": flags.strip()},
                           capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
