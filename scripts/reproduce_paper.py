@@ -569,10 +569,9 @@ class PreparedJob:
 
     def _lower(self) -> Any:
         target = jax.devices()[0]
-        if self.job.kind == "random":
-            inputs: Any = (jax.random.PRNGKey(self.RANDOM_KEY),)
         with constants_on(tracing_device(target)):
             if self.job.kind == "random":
+                inputs: Any = (jax.random.PRNGKey(self.RANDOM_KEY),)
                 program = random_policy_program(task_config(self.spec),
                                                 self.args.random_episodes)
             else:
