@@ -67,10 +67,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import math
 import os
 import pathlib
+import socket
 import subprocess
 import sys
 import tempfile
@@ -525,7 +527,9 @@ def tracing_device(target: jax.Device) -> jax.Device | None:
     compile behind a running program ended 7.7-10.6 s after that program had, 52 s of an
     idle GPU over six jobs; we think those reads, from an accelerator busy with the
     previous job's program, waited for it (not profiled on the GPU). Read from the host,
-    they cannot wait on the accelerator."""
+    they cannot wait on the accelerator. Measured since on four tasks (H100, 2026-12-14,
+    results/table1_rollout_4tasks/raw/): the gaps shrank to 5.6-6.5 s; the rest of each
+    compile's wait is not explained yet (XLA's autotuner runs kernels on the GPU)."""
     if target.platform == "cpu":
         return None
     try:
@@ -604,7 +608,8 @@ class PreparedJob:
         shared = {"wall_s": compile_s + time.perf_counter() - start,
                   "started_at": self.compiling.began_at, "ended_at": time.time(),
                   "device": device_name(),
-                  "xla_flags": os.environ.get("XLA_FLAGS", "")}
+                  "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                  "process": self.args.process_id}
         if len(self.job.parts) > 1:
             shared["program"] = str(self.job)  # the parts' times are the whole program's
         return {part.cache_name: {"spec": job_spec(self.args, part), **parts[part.cache_name],
@@ -887,6 +892,49 @@ def elapsed_seconds(jobs: list[dict[str, Any]]) -> float | None:
     return total
 
 
+def device_idle(jobs: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """Where the device sat idle in one process that ran `jobs` one after another on it:
+    the first program's compile (nothing runs before it) and the gaps between one
+    program's end and the next one's start, in run order. A job's run began
+    `wall_s - compile_s` before its `ended_at`; jobs with the same times are one program.
+    None when a job lacks its times, the jobs come from several processes (a resumed run)
+    or two runs overlap (concurrent workers): no one device's timeline."""
+    if len({job.get("process") for job in jobs}) > 1:
+        return None  # a resumed run: several processes' jobs
+    spans = set()
+    for job in jobs:
+        if not all(k in job for k in ("started_at", "ended_at", "wall_s", "compile_s")):
+            return None
+        run_from = job["ended_at"] - (job["wall_s"] - job["compile_s"])
+        spans.add((run_from, job["ended_at"], job["started_at"]))
+    if not spans:
+        return None
+    runs = sorted(spans)
+    gaps = [later[0] - earlier[1] for earlier, later in itertools.pairwise(runs)]
+    if any(gap < -0.5 for gap in gaps):  # beyond the clocks' rounding: runs side by side
+        return None
+    between = [max(0.0, gap) for gap in gaps]
+    first = max(0.0, runs[0][0] - runs[0][2])
+    return {"first_compile_s": first, "between_programs_s": between,
+            "total_s": first + sum(between)}
+
+
+def _device_jobs(jobs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The jobs that ran on the accelerator: those on the host CPU beside it
+    (`--random-on host`) left out; all of them where every one ran on a CPU."""
+    accelerated = [job for job in jobs if not str(job.get("device", "")).startswith("cpu")]
+    return accelerated or jobs
+
+
+def _idle_text(idle: dict[str, Any] | None) -> str:
+    if idle is None:
+        return "device idle time not known (job times missing, or concurrent workers)"
+    gaps = ", ".join(f"{gap:.1f}" for gap in idle["between_programs_s"]) or "none"
+    return (f"device idle {idle['total_s']:.1f} s: first compile "
+            f"{idle['first_compile_s']:.1f} s, between programs "
+            f"{sum(idle['between_programs_s']):.1f} s ({gaps})")
+
+
 # ----------------------------------------------------------------------------- results
 
 def collect_table1(args: argparse.Namespace, cache: Cache) -> dict[str, dict[str, Any]]:
@@ -1070,6 +1118,8 @@ def write_table1(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
         "wall_s": float(sum(info["wall_s"] for info in task_info.values())),
         "elapsed_s": elapsed_seconds([job for d in tasks.values()
                                       for job in (d, d["random_job"])]),
+        "device_idle": device_idle(_device_jobs([job for d in tasks.values()
+                                                 for job in (d, d["random_job"])])),
         "device": ", ".join(devices),
         "tasks": task_info,
         "steps": any_task["env_steps_per_run"],
@@ -1094,6 +1144,9 @@ def write_table1(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
             "normalized": "per task (score - random) / (best setting's mean - random); "
                           "averaged over every task and seed",
             "wall_s": "sum over tasks of compile + run + random-policy seconds",
+            "device_idle": "seconds the device running the task programs sat idle in one "
+                           "process: the first compile and the gaps between programs "
+                           "(null with concurrent workers or without job times)",
             "elapsed_s": "wall-clock time during which at least one of these jobs ran "
                          "(concurrent workers counted once; the gaps between staged "
                          "calls and process start-up not counted); null for results saved "
@@ -1126,7 +1179,8 @@ def _table1_markdown(result: dict[str, Any]) -> str:
     lines += [f"{len(tasks)} tasks x {len(result['seeds'])} seeds, "
               f"{result['steps']:,} env steps a run; device {result['device']}; "
               f"wall time {result['wall_s']:.0f} s (compile + run + random policy, summed "
-              f"over tasks; {_elapsed_text(result['elapsed_s'])}). " + CAVEAT, "",
+              f"over tasks; {_elapsed_text(result['elapsed_s'])}; "
+              f"{_idle_text(result.get('device_idle'))}). " + CAVEAT, "",
               "## Average normalised score (random = 0, best setting = 1)", "",
               "| setting | ours | paper | our rank |", "|---|---|---|---|"]
     for name, score in result["scores"].items():
@@ -1265,6 +1319,9 @@ def write_compare(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
         "wall_s": _program_seconds(tasks),
         "elapsed_s": elapsed_seconds([a for d in tasks.values()
                                       for a in d["algorithms"].values() if "source" not in a]),
+        "device_idle": device_idle(_device_jobs([a for d in tasks.values()
+                                                 for a in d["algorithms"].values()
+                                                 if "source" not in a])),
         "device": ", ".join(devices),
         "missing": [t for t in args.report_tasks if t not in tasks],
         "process_wall_s": time.perf_counter() - process_start,
@@ -1296,7 +1353,8 @@ def _compare_markdown(result: dict[str, Any]) -> str:
     lines += ["", "## Agreement with the paper", ""]
     lines += [f"- {line}" for line in result["verdict"]["text"]]
     lines += ["", f"Device {result['device']}; wall time {result['wall_s']:.0f} s of own "
-              f"programs summed, each once ({_elapsed_text(result['elapsed_s'])}; PPO reused "
+              f"programs summed, each once ({_elapsed_text(result['elapsed_s'])}; "
+              f"{_idle_text(result.get('device_idle'))}; PPO reused "
               "from Table 1 where marked in compare.json; a program that also ran Table 1's "
               "lanes is counted whole here and in Table 1's wall time).", "",
               "![Figure 3](figure3.png)", ""]
@@ -1466,6 +1524,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     # The tables cover every finished task of the same shapes, not only this call's --tasks:
     # a call for some tasks adds them to the report instead of shrinking it.
     args.report_tasks = args.tasks + [t for t in defaults["tasks"] if t not in args.tasks]
+    # Stamped on the jobs this process runs, so that `device_idle` reads one timeline.
+    args.process_id = f"{socket.gethostname()}:{os.getpid()}:{time.time():.0f}"
     unknown = [s for s in args.settings if s not in TABLE1_SETTINGS]
     if unknown:
         parser.error(f"--settings: unknown {', '.join(unknown)}; choose from "
@@ -1548,6 +1608,7 @@ def print_summary(table1: dict[str, Any] | None, compare: dict[str, Any] | None)
                   f"{info['device']}")
         print(f"  total wall {table1['wall_s']:.0f} s (sum over tasks; "
               f"{_elapsed_text(table1['elapsed_s'])}) on {table1['device']}")
+        print(f"  {_idle_text(table1.get('device_idle'))}")
         print("  " + "\n  ".join(table1["verdict"]["text"]))
     if compare is not None:
         print("\nComparison (mean score over seeds)")

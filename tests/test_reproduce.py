@@ -387,6 +387,30 @@ def test_elapsed_counts_overlapping_jobs_once():
     assert repro.elapsed_seconds([]) == 0.0
 
 
+def _job(start: float, compile_s: float, run_from: float, end: float, **extra: object) -> dict:
+    return {"started_at": start, "compile_s": compile_s, "ended_at": end,
+            "wall_s": compile_s + end - run_from, "device": "gpu: H100", **extra}
+
+
+def test_device_idle_reads_the_first_compile_and_the_gaps_between_programs():
+    # A compiles 0-20 and runs 20-70; B compiled behind it and runs 76-150; C runs 150-200.
+    a, b, c = _job(0, 20, 20, 70), _job(20, 56, 76, 150), _job(76, 70, 150, 200)
+    host = _job(25, 10, 35, 36, device="cpu: cpu")  # a random-policy job beside them
+    idle = repro.device_idle(repro._device_jobs([c, host, a, b, {**b}]))  # b twice: one program
+    assert idle["first_compile_s"] == pytest.approx(20.0)
+    assert idle["between_programs_s"] == pytest.approx([6.0, 0.0])
+    assert idle["total_s"] == pytest.approx(26.0)
+    assert "between programs 6.0 s (6.0, 0.0)" in repro._idle_text(idle)
+    # no single timeline: runs that overlap (workers), several processes, missing times
+    assert repro.device_idle([a, _job(0, 20, 30, 80)]) is None
+    assert repro.device_idle([{**a, "process": "p1"}, {**b, "process": "p2"}]) is None
+    assert repro.device_idle([a, {"started_at": 1.0, "ended_at": 2.0}]) is None
+    assert "not known" in repro._idle_text(None)
+    # on a CPU every job is the device's
+    cpu = [{**a, "device": "cpu: cpu"}, {**b, "device": "cpu: cpu"}]
+    assert repro._device_jobs(cpu) == cpu
+
+
 # ---------------------------------------------------------------------------------------
 # Toy-size runs of both experiments (2 of our tasks, 2 settings, 2 seeds, 4096 steps), in a
 # subprocess, as the script runs from the command line (its own process and JAX backend).
