@@ -630,12 +630,20 @@ def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
     ready first: in the whole Table 1 on an H100 (results/gpu_log_2026-12-13_h100_table1_
     rollout.txt), three compiles side by side at the start each took 65 s, where the same
     programs had compiled in 29-30 s each one at a time.
+
+    Yet a compile started behind a running program ended 5.6-6.5 s after that program did
+    (H100, results/table1_rollout_4tasks/raw/), each time: some part of it waits for the
+    GPU. With `--compile-chain first` only the first job compiles alone (the GPU waits for
+    it); the later ones start side by side once it has ended, so that the waits for a busy
+    GPU can fall in the same gap instead of one gap per program (not measured on a GPU).
     """
     skipped: list[Job] = []
     queue = [job for job in jobs if not is_done(args, cache, job)]
     host_jobs = [job for job in queue if job.kind == "random"] if random_on_host(args) else []
     queue = [job for job in queue if job not in host_jobs]
-    last: list[PreparedJob] = []  # the job prepared last: the next one compiles after it
+    # The job the next one compiles after: the one prepared last (--compile-chain all) or
+    # the first one (first).
+    last: list[PreparedJob] = []
 
     def take(ahead_s: float) -> tuple[PreparedJob, float] | None:
         """The next job that fits the budget after `ahead_s` more seconds, compiling."""
@@ -656,8 +664,10 @@ def run_jobs(args: argparse.Namespace, cache: Cache, jobs: list[Job],
             waits = after is not None and not after.compiling.done()
             print(f"[{job}] " + (f"compiles after [{after.job}]" if waits else "compiling")
                   + f"{note} ...", flush=True)
-            last[:] = [PreparedJob(args, job, after=after)]
-            return last[0], estimate
+            prepared = PreparedJob(args, job, after=after)
+            if args.compile_chain == "all" or not last:
+                last[:] = [prepared]
+            return prepared, estimate
         return None
 
     pending: list[tuple[PreparedJob, float]] = []  # compiling or compiled, in run order
@@ -1460,8 +1470,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--time-budget", type=float, help="seconds: start no task program "
                         "whose estimate would end past it (rerun to continue)")
     parser.add_argument("--compile-ahead", type=int, default=2,
-                        help="jobs prepared while one runs; they compile in a thread one "
-                        "at a time, in run order (default 2)")
+                        help="jobs prepared while one runs, each compiling in a thread "
+                        "(default 2)")
+    parser.add_argument("--compile-chain", choices=("all", "first"), default="all",
+                        help="'all' (default): each prepared job compiles once the one "
+                        "before it has, one at a time in run order; 'first': only the "
+                        "first job compiles alone, the later ones side by side once it has "
+                        "ended (so that compiles that wait for a busy GPU wait together)")
     parser.add_argument("--sgd-unroll", type=int, default=1,
                         help="PPOConfig.sgd_unroll of the task programs: minibatch steps per "
                         "pass of the compiled SGD loop, a speed knob (default 1)")

@@ -583,8 +583,8 @@ def test_bad_per_task_options_exit_2_naming_them(argv, message, tmp_path, capsys
     assert message in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("ahead", [0, 1, 2])
-def test_run_jobs_compiles_the_next_jobs_while_one_runs(ahead, monkeypatch):
+@pytest.mark.parametrize("ahead,chain", [(0, "all"), (1, "all"), (2, "all"), (2, "first")])
+def test_run_jobs_compiles_the_next_jobs_while_one_runs(ahead, chain, monkeypatch):
     events, prepared = [], []
 
     class FakeJob:  # a PreparedJob that logs when it starts compiling and when it runs
@@ -605,7 +605,7 @@ def test_run_jobs_compiles_the_next_jobs_while_one_runs(ahead, monkeypatch):
     monkeypatch.setattr(repro, "PreparedJob", FakeJob)
     monkeypatch.setattr(repro, "is_done", lambda args, cache, job: False)
     monkeypatch.setattr(repro, "estimate_seconds", lambda args, job: None)
-    args = repro.parse_args(["--compile-ahead", str(ahead)])
+    args = repro.parse_args(["--compile-ahead", str(ahead), "--compile-chain", chain])
     jobs = [repro.Job("random", task) for task in "abcde"]
     assert repro.run_jobs(args, FakeCache(), jobs, None) == []
     for index, task in enumerate("abcde"):
@@ -614,8 +614,10 @@ def test_run_jobs_compiles_the_next_jobs_while_one_runs(ahead, monkeypatch):
         runs_before = sum(kind == "run" for kind, _ in events[:compiled])
         assert runs_before == max(0, index - ahead), (ahead, events)
     assert [t for kind, t in events if kind == "run"] == list("abcde")
-    # One compile at a time, in run order: each job's compile waits for the one before.
-    assert [job.after for job in prepared] == [None, *prepared[:-1]]
+    if chain == "all":  # one compile at a time, in run order: each waits for the one before
+        assert [job.after for job in prepared] == [None, *prepared[:-1]]
+    else:  # the first compiles alone, the others side by side once it has ended
+        assert [job.after for job in prepared] == [None] + [prepared[0]] * 4
 
 
 def test_chained_background_compiles_run_one_at_a_time_in_order():
