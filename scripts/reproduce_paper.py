@@ -163,6 +163,10 @@ COMPILE_S_H100 = {
 # value. Assumptions (not measured): one compile of the whole run where COMPILE_S_H100 has
 # none, one compile of the random-policy rollout.
 EST_SGD_STEP_S = 7e-5
+# The end of a compile behind a running program that the GPU still waits for: each such
+# compile ended 5.6-6.5 s after the program before it (H100, 2026-12-14,
+# results/table1_rollout_4tasks/raw/; `device_idle`).
+EST_COMPILE_TAIL_S = 6.0
 EST_COMPILE_S = 40.0
 EST_RANDOM_COMPILE_S = 15.0
 
@@ -1595,8 +1599,9 @@ def print_estimate(args: argparse.Namespace, jobs: list[Job]) -> float:
     if host and any(job.kind == "random" for job in jobs):
         print("  (the random-policy jobs run on the host CPU beside it: --random-on)")
     if args.compile_ahead and len(jobs) > 1:
-        # Every compile but the first overlaps the job running before it.
-        hidden = sum(compile_estimate(job) for job in estimated if job is not jobs[0])
+        # Every compile but the first overlaps the job running before it, but for its tail.
+        hidden = sum(max(0.0, compile_estimate(job) - EST_COMPILE_TAIL_S)
+                     for job in estimated if job is not jobs[0])
         print(f"{'  of which compiles hidden behind earlier jobs (--compile-ahead)':<75} "
               f"{hidden:>8.0f}  (~{(total - hidden) / 60:.1f} min left)")
     if args.workers > 1:
@@ -1608,7 +1613,9 @@ def print_estimate(args: argparse.Namespace, jobs: list[Job]) -> float:
               f"{longest:>8.0f}  "
               f"(~{longest / 60:.1f} min)")
     print(f"(env rates of issue 4 at 2112 envs; compiles as measured alone on an H100, else "
-          f"{EST_COMPILE_S:.0f} s; SGD step {EST_SGD_STEP_S * 1e6:.0f} us, from the H100 profile)")
+          f"{EST_COMPILE_S:.0f} s, of which the last {EST_COMPILE_TAIL_S:.0f} s wait for the "
+          f"GPU behind a running job; SGD step {EST_SGD_STEP_S * 1e6:.0f} us, from the H100 "
+          "profile)")
     return total
 
 
