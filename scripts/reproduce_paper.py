@@ -533,7 +533,8 @@ def tracing_device(target: jax.Device) -> jax.Device | None:
     previous job's program, waited for it (not profiled on the GPU). Read from the host,
     they cannot wait on the accelerator. Measured since on four tasks (H100, 2026-12-14,
     results/table1_rollout_4tasks/raw/): the gaps shrank to 5.6-6.5 s; the rest of each
-    compile's wait is not explained yet (XLA's autotuner runs kernels on the GPU)."""
+    compile's wait is not explained yet (XLA's autotuner runs kernels on the GPU, though
+    turning it off did not shorten a compile with the GPU idle)."""
     if target.platform == "cpu":
         return None
     try:
@@ -942,7 +943,8 @@ def _device_jobs(jobs: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def _idle_text(idle: dict[str, Any] | None) -> str:
     if idle is None:
-        return "device idle time not known (job times missing, or concurrent workers)"
+        return ("device idle time not known (job times missing, jobs of several processes, "
+                "or concurrent workers)")
     gaps = ", ".join(f"{gap:.1f}" for gap in idle["between_programs_s"]) or "none"
     return (f"device idle {idle['total_s']:.1f} s: first compile "
             f"{idle['first_compile_s']:.1f} s, between programs "
