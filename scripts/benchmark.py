@@ -314,7 +314,7 @@ def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) ->
     import numpy as np
 
     import ppo_jax
-    from ppo_jax import environments
+    from ppo_jax import environments, train
     from ppo_jax.config import RESETS
     from ppo_jax.networks import make_networks
     from ppo_jax.rollout import Transition, policy_action
@@ -404,6 +404,29 @@ def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) ->
             _log(f"ours {row.name}: SGD phase alone {sgd_s * 1e3:.1f} ms per iteration")
         except Exception as exc:  # noqa: BLE001
             rec.error("sgd breakdown", exc)
+
+    if row.sgd_breakdown and remaining() > cost:
+        try:
+            # The acting half alone (policy, our wrappers, resets, reward scaling): with the
+            # raw env step and the SGD phase it splits the iteration into four parts.
+            env = environments.make_env_from_config(config)
+            collect = jax.jit(functools.partial(train.collect_fn, config=config, env=env,
+                                                networks=make_networks(config, env.action_size)))
+            t = time.perf_counter()
+            compiled_collect = collect.lower(state).compile()
+            rollout_compile_s = time.perf_counter() - t
+
+            def call(carry):
+                return compiled_collect(carry[0])
+
+            _, times = _time_calls(call, compiled_collect(state),
+                                   target_s=min(2.0, row.target_s), min_calls=3,
+                                   max_calls=20)
+            rollout_s = sum(times) / len(times)
+            rec.set(rollout_s_per_iter=rollout_s, rollout_compile_s=rollout_compile_s)
+            _log(f"ours {row.name}: acting half alone {rollout_s * 1e3:.1f} ms per iteration")
+        except Exception as exc:  # noqa: BLE001
+            rec.error("rollout breakdown", exc)
 
     for other in (mode for mode in RESETS if mode != config.reset):
         if not (row.reset_variants and remaining() > cost + row.target_s):
@@ -678,13 +701,9 @@ def run_parent(args: argparse.Namespace, rows: list[Row]) -> int:
                                                     data.get("brax_first_iter_s"))
         if data.get("sgd_s_per_iter") and data.get("ours_iteration_s") and data.get("raw_sps"):
             raw_iter_s = data["steps_per_iteration"] / data["raw_sps"]
-            data["profile_s_per_iter"] = {
-                "total": data["ours_iteration_s"],
-                "env_step_raw": raw_iter_s,
-                "sgd_phase": data["sgd_s_per_iter"],
-                "rest (policy, wrappers, reset, GAE inputs)":
-                    data["ours_iteration_s"] - raw_iter_s - data["sgd_s_per_iter"],
-            }
+            data["profile_s_per_iter"] = profile(data["ours_iteration_s"], raw_iter_s,
+                                                 data["sgd_s_per_iter"],
+                                                 data.get("rollout_s_per_iter"))
         results.append(data)
         for d in out_dirs:
             write_results(merge_rows(results, earlier), d, tiny=args.tiny)
@@ -822,6 +841,22 @@ def _measured(row: dict[str, Any]) -> set[str]:
 
 def measured_anything(row: dict[str, Any]) -> bool:
     return bool(_measured(row))
+
+
+def profile(total: float, env_raw: float, sgd: float, acting: float | None
+            ) -> dict[str, float]:
+    """Where an iteration's seconds go, from its parts timed alone: the raw env step, the
+    acting half (`collect_fn`: env step, policy, wrappers, resets), the SGD phase
+    (`ppo_update_fn`). Without the acting half the policy, wrappers and GAE inputs are one
+    rest. Parts timed in programs of their own need not add up to the whole: a negative
+    rest says so (on a 2-core CPU the tiny row's came out at -3 of 20 ms)."""
+    if acting is None:
+        return {"total": total, "env_step_raw": env_raw, "sgd_phase": sgd,
+                "rest (policy, wrappers, reset, GAE inputs)": total - env_raw - sgd}
+    return {"total": total, "env_step_raw": env_raw,
+            "acting beyond the raw step (policy, wrappers, resets)": acting - env_raw,
+            "sgd_phase": sgd,
+            "rest (GAE inputs, statistics, the program's glue)": total - acting - sgd}
 
 
 def merge_rows(new: list[dict[str, Any]], old: list[dict[str, Any]]) -> list[dict[str, Any]]:

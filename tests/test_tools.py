@@ -286,6 +286,16 @@ def test_benchmark_merge_keeps_the_old_row_where_the_new_one_measured_less():
     assert benchmark.merge_rows([old[0]], [raw_only]) == [{**raw_only, "partial_rerun": old[0]}]
 
 
+def test_benchmark_profile_splits_an_iteration_into_its_timed_parts():
+    benchmark = _script("benchmark")
+    parts = benchmark.profile(0.400, 0.250, 0.120, 0.270)
+    assert parts["acting beyond the raw step (policy, wrappers, resets)"] == pytest.approx(0.020)
+    assert parts["rest (GAE inputs, statistics, the program's glue)"] == pytest.approx(0.010)
+    assert sum(v for k, v in parts.items() if k != "total") == pytest.approx(0.400)
+    lumped = benchmark.profile(0.400, 0.250, 0.120, None)  # the acting half not timed
+    assert lumped["rest (policy, wrappers, reset, GAE inputs)"] == pytest.approx(0.030)
+
+
 def test_benchmark_notes_a_partial_rerun(tmp_path):
     benchmark = _script("benchmark")
     old = {"env": "humanoid", "backend": "mjx", "num_envs": 8, "ours_sps": 1.0,
