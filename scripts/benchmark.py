@@ -309,6 +309,22 @@ def _train_ours(row: Row, config, *, target_s: float, min_iterations: int,
     return state, record
 
 
+def _time_alone(row: Row, jitted: Any, state: Any, *rest: Any, **static: Any
+                ) -> tuple[float, float]:
+    """(seconds per call, compile seconds) of `jitted(state, *rest)` compiled on its own,
+    each call taking the state the one before returned (the first element of its output)."""
+    t = time.perf_counter()
+    compiled = jitted.lower(state, *rest, **static).compile()
+    compile_s = time.perf_counter() - t
+
+    def call(carry):
+        return compiled(carry[0], *rest)
+
+    _, times = _time_calls(call, compiled(state, *rest), target_s=min(2.0, row.target_s),
+                           min_calls=3, max_calls=20)
+    return sum(times) / len(times), compile_s
+
+
 def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) -> None:
     import jax
     import numpy as np
@@ -389,17 +405,7 @@ def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) ->
                                next_obs=normal(obs_dim))
             batch = jax.device_put(batch)
             update = jax.jit(ppo_jax.ppo_update_fn, static_argnames=("config",))
-            t = time.perf_counter()
-            compiled_update = update.lower(state, batch, config=config).compile()
-            sgd_compile_s = time.perf_counter() - t
-
-            def call(carry):
-                return compiled_update(carry[0], batch)
-
-            _, times = _time_calls(call, compiled_update(state, batch),
-                                   target_s=min(2.0, row.target_s), min_calls=3,
-                                   max_calls=20)
-            sgd_s = sum(times) / len(times)
+            sgd_s, sgd_compile_s = _time_alone(row, update, state, batch, config=config)
             rec.set(sgd_s_per_iter=sgd_s, sgd_compile_s=sgd_compile_s)
             _log(f"ours {row.name}: SGD phase alone {sgd_s * 1e3:.1f} ms per iteration")
         except Exception as exc:  # noqa: BLE001
@@ -412,17 +418,7 @@ def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) ->
             env = environments.make_env_from_config(config)
             collect = jax.jit(functools.partial(train.collect_fn, config=config, env=env,
                                                 networks=make_networks(config, env.action_size)))
-            t = time.perf_counter()
-            compiled_collect = collect.lower(state).compile()
-            rollout_compile_s = time.perf_counter() - t
-
-            def call(carry):
-                return compiled_collect(carry[0])
-
-            _, times = _time_calls(call, compiled_collect(state),
-                                   target_s=min(2.0, row.target_s), min_calls=3,
-                                   max_calls=20)
-            rollout_s = sum(times) / len(times)
+            rollout_s, rollout_compile_s = _time_alone(row, collect, state)
             rec.set(rollout_s_per_iter=rollout_s, rollout_compile_s=rollout_compile_s)
             _log(f"ours {row.name}: acting half alone {rollout_s * 1e3:.1f} ms per iteration")
         except Exception as exc:  # noqa: BLE001
