@@ -912,8 +912,10 @@ def device_idle(jobs: list[dict[str, Any]]) -> dict[str, Any] | None:
     the first program's compile (nothing runs before it) and the gaps between one
     program's end and the next one's start, in run order. A job's run began
     `wall_s - compile_s` before its `ended_at`; jobs with the same times are one program.
-    None when a job lacks its times, the jobs come from several processes (a resumed run)
-    or two runs overlap (concurrent workers): no one device's timeline."""
+    Jobs on the host CPU beside an accelerator are left out (`_device_jobs`). None when a
+    job lacks its times, the jobs come from several processes (a resumed run) or two runs
+    overlap (concurrent workers): no one device's timeline."""
+    jobs = _device_jobs(jobs)
     if len({job.get("process") for job in jobs}) > 1:
         return None  # a resumed run: several processes' jobs
     spans = set()
@@ -1110,6 +1112,7 @@ def write_table1(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
         return None
     per_task = {t: d["scores"] for t, d in tasks.items()}
     random_scores = {t: d["random"] for t, d in tasks.items()}
+    jobs = [job for d in tasks.values() for job in (d, d["random_job"])]
     scores, normalized = normalized_scores(per_task, random_scores)
     devices = sorted({d["device"] for d in tasks.values()})
     task_info = {t: {"backend": d["spec"]["backend"], "episode_length": d["spec"]["episode_length"],
@@ -1132,10 +1135,8 @@ def write_table1(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
         "normalized_per_task": normalized,
         "random_scores": random_scores,
         "wall_s": float(sum(info["wall_s"] for info in task_info.values())),
-        "elapsed_s": elapsed_seconds([job for d in tasks.values()
-                                      for job in (d, d["random_job"])]),
-        "device_idle": device_idle(_device_jobs([job for d in tasks.values()
-                                                 for job in (d, d["random_job"])])),
+        "elapsed_s": elapsed_seconds(jobs),
+        "device_idle": device_idle(jobs),
         "device": ", ".join(devices),
         "tasks": task_info,
         "steps": any_task["env_steps_per_run"],
@@ -1277,6 +1278,9 @@ def write_compare(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
     per_task = {t: {a: d["algorithms"][a]["scores"][a] for a in algorithms}
                 for t, d in tasks.items()}
     random_scores = {t: d["random"] for t, d in tasks.items()}
+    # The comparison's own programs: PPO taken from Table 1's lanes (its "source") ran there
+    own_jobs = [a for d in tasks.values() for a in d["algorithms"].values()
+                if "source" not in a]
     _, normalized = normalized_scores(per_task, random_scores)
     means = {t: {a: float(np.mean(s)) for a, s in v.items()} for t, v in per_task.items()}
     wins = {}
@@ -1333,11 +1337,8 @@ def write_compare(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
         "ppo_source": {t: d["algorithms"].get("ppo_clip", {}).get("source", "own run")
                        for t, d in tasks.items()},
         "wall_s": _program_seconds(tasks),
-        "elapsed_s": elapsed_seconds([a for d in tasks.values()
-                                      for a in d["algorithms"].values() if "source" not in a]),
-        "device_idle": device_idle(_device_jobs([a for d in tasks.values()
-                                                 for a in d["algorithms"].values()
-                                                 if "source" not in a])),
+        "elapsed_s": elapsed_seconds(own_jobs),
+        "device_idle": device_idle(own_jobs),
         "device": ", ".join(devices),
         "missing": [t for t in args.report_tasks if t not in tasks],
         "process_wall_s": time.perf_counter() - process_start,
