@@ -32,7 +32,7 @@ def evaluate_run(out_dir: str, episodes: int, seed: int = 0,
     report: dict = {"run": os.path.abspath(out_dir), "env": config.env,
                     "backend": config.backend, "episodes": episodes, "seed": seed,
                     "episode_length": episode_length or evaluate.episode_length_of(
-                        config, environments.make_base_env(config.env, config.backend))}
+                        config, environments.make_base_env_from_config(config))}
     for mode in MODES:
         deterministic = mode == "deterministic"
         policy = load_policy(out_dir, deterministic=deterministic, step=step)

@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     except (runner.RunError, CheckpointError) as error:
         print(f"render: {error}", file=sys.stderr)
         return 2
-    env = environments.make_base_env(config.env, config.backend)
+    env = environments.make_base_env_from_config(config)
     trajectory = render.rollout(config, policy, jax.random.PRNGKey(args.seed),
                                 episode_length=args.episode_length,
                                 deterministic=not args.stochastic, env=env)

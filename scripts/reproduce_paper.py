@@ -331,6 +331,11 @@ def lanes_metrics(outputs: list[Any]) -> list[dict[str, np.ndarray]]:
             for _, metrics in outputs]
 
 
+def speed_knobs(args: argparse.Namespace) -> dict[str, Any]:
+    """The config fields that change a program's speed and not its results, from the flags."""
+    return dict(sgd_unroll=args.sgd_unroll, solver_loop=args.solver_loop)
+
+
 def random_policy_program(config: ppo_jax.PPOConfig, num_episodes: int) -> Any:
     """The jitted `key -> returns` of `num_episodes` episodes of uniformly random actions in
     the env's action range (each episode its own env slot; the first episode's return)."""
@@ -563,14 +568,14 @@ class PreparedJob:
         self.names: list[list[str]] = []
         if job.kind != "random":
             if job.kind == "table1":
-                config = task_config(self.spec, sgd_unroll=args.sgd_unroll)
+                config = task_config(self.spec, **speed_knobs(args))
                 self.groups.append(Group(config, *lane_inputs(config, args.settings,
                                                               self.spec.seeds)))
                 self.names.append(args.settings)
             seed_keys = jnp.stack([jax.random.PRNGKey(seed) for seed in self.spec.seeds])
             for algorithm in job.algorithms:
                 self.groups.append(Group(task_config(self.spec, **ALGORITHMS[algorithm],
-                                                     sgd_unroll=args.sgd_unroll),
+                                                     **speed_knobs(args)),
                                          seed_keys))
                 self.names.append([algorithm])
         self.compiling = runner.BackgroundCompile(
@@ -581,7 +586,8 @@ class PreparedJob:
         with constants_on(tracing_device(target)):
             if self.job.kind == "random":
                 inputs: Any = (jax.random.PRNGKey(self.RANDOM_KEY),)
-                program = random_policy_program(task_config(self.spec),
+                program = random_policy_program(task_config(self.spec,
+                                                            **speed_knobs(self.args)),
                                                 self.args.random_episodes)
             else:
                 program, inputs = lanes_program(self.groups)
@@ -1487,6 +1493,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--sgd-unroll", type=int, default=1,
                         help="PPOConfig.sgd_unroll of the task programs: minibatch steps per "
                         "pass of the compiled SGD loop, a speed knob (default 1)")
+    parser.add_argument("--solver-loop", choices=ppo_jax.config.SOLVER_LOOPS,
+                        default=ppo_jax.PPOConfig.solver_loop,
+                        help="PPOConfig.solver_loop of every program: how Brax's generalized "
+                        "contact solver runs its iterations, a speed knob (default "
+                        "%(default)s)")
     parser.add_argument("--random-on", choices=("auto", "host", "device"), default="auto",
                         help="where the random-policy jobs run: 'host' on the host CPU, in "
                         "a child process on an eighth of the cores, beside the task "

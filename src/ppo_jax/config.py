@@ -19,6 +19,7 @@ OBJECTIVES = ("pg", "cpi", "clip", "kl", "clip_kl")
 RESETS = ("random", "rollout", "cached")
 ACTIVATIONS = ("tanh", "relu", "elu", "silu", "swish")
 BACKENDS = ("generalized", "mjx", "positional", "spring")
+SOLVER_LOOPS = ("while", "scan")
 POLICY_STDS = ("fixed", "state")
 KERNEL_INITS = ("orthogonal", "lecun_uniform")
 ENTROPY_ESTIMATES = ("gaussian", "sample")
@@ -62,6 +63,11 @@ class PPOConfig:
                         "episode (one env.reset per env step); 'rollout' draws one fresh start "
                         "per env slot at the start of every rollout (an env.reset per slot per "
                         "iteration); 'cached' restarts every slot from its first state forever")
+    solver_loop: str = _field("scan", "generalized backend only: how the contact solver's "
+                              "iterations run. 'scan' is Brax's own (fixed-length loops whose "
+                              "finished iterations a vmapped program computes anyway); 'while' "
+                              "stops once every env in the batch has finished: the same "
+                              "iterates, not differentiable through the physics")
     nan_termination: bool = _field(True, "end an episode whose physics turns non-finite as "
                                    "terminated (counted in the metrics) instead of poisoning "
                                    "the batch")
@@ -223,7 +229,8 @@ def validate(config: PPOConfig) -> None:
     c = config
     _check(c.objective in OBJECTIVES, "objective",
            f"unknown objective {c.objective!r}; choose one of: {', '.join(OBJECTIVES)}")
-    for name, choices in (("reset", RESETS), ("activation", ACTIVATIONS),
+    for name, choices in (("reset", RESETS), ("solver_loop", SOLVER_LOOPS),
+                          ("activation", ACTIVATIONS),
                           ("policy_std", POLICY_STDS), ("kernel_init", KERNEL_INITS),
                           ("entropy_estimate", ENTROPY_ESTIMATES),
                           ("obs_stats_update", OBS_STATS_UPDATES)):

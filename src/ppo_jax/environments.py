@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State, Wrapper
 
+from ppo_jax import brax_pipeline
 from ppo_jax import envs as own_envs
 from ppo_jax.config import BACKENDS
 
@@ -87,12 +88,15 @@ def check_env_name(name: str, backend: str | None = None) -> tuple[str, str | No
     return base, backend
 
 
-def make_base_env(name: str, backend: str | None = None) -> Env:
-    """The raw env by name, without our wrappers.
+def make_base_env(name: str, backend: str | None = None, solver_loop: str = "scan") -> Env:
+    """The raw env by name, without our wrappers. `solver_loop` ("scan" or "while") picks how
+    a Brax env on the generalized backend runs its contact solver (`brax_pipeline`); other
+    envs ignore it.
 
     Raises:
       ValueError: naming the env and the choices when the name is unknown.
     """
+    brax_pipeline.check_solver_loop(solver_loop)
     base, backend = check_env_name(name, backend)
     options = {"backend": backend} if backend else {}
     if base.startswith(BRAX_PREFIX):
@@ -102,7 +106,8 @@ def make_base_env(name: str, backend: str | None = None) -> Env:
                                                     **options))
         from brax import envs as brax_envs
 
-        return _on_default_device(brax_envs.get_environment(brax_name, **options))
+        env = brax_envs.get_environment(brax_name, **options)
+        return _on_default_device(brax_pipeline.use_solver_loop(env, solver_loop))
     return own_envs.make(base, **options)
 
 
@@ -145,9 +150,10 @@ def random_actions(env: Env, key: jax.Array, batch: int) -> jax.Array:
 
 
 def make_env(name: str, *, backend: str | None = None, episode_length: int | None = None,
-             reset: str = "random", nan_termination: bool = True) -> Env:
+             reset: str = "random", nan_termination: bool = True,
+             solver_loop: str = "scan") -> Env:
     """The env `name` inside our wrapper stack (see the module docstring)."""
-    env = make_base_env(name, backend)
+    env = make_base_env(name, backend, solver_loop)
     length = episode_length or default_episode_length(env)
     if nan_termination:
         env = NanGuard(env)
@@ -156,9 +162,15 @@ def make_env(name: str, *, backend: str | None = None, episode_length: int | Non
     return EpisodeStats(env)
 
 
+def make_base_env_from_config(config: Any) -> Env:
+    """`make_base_env` for a `PPOConfig`'s env, backend and solver loop."""
+    return make_base_env(config.env, config.backend, config.solver_loop)
+
+
 def make_env_from_config(config: Any, **overrides: Any) -> Env:
     kwargs = dict(backend=config.backend, episode_length=config.episode_length,
-                  reset=config.reset, nan_termination=config.nan_termination)
+                  reset=config.reset, nan_termination=config.nan_termination,
+                  solver_loop=config.solver_loop)
     kwargs.update(overrides)
     return make_env(config.env, **kwargs)
 

@@ -92,7 +92,7 @@ def rollout(config: PPOConfig, policy: Callable[..., jax.Array], key: jax.Array,
       deterministic: how `policy` is called.
       env: the raw env, if already built (`environments.make_base_env`).
     """
-    env = env or environments.make_base_env(config.env, config.backend)
+    env = env or environments.make_base_env_from_config(config)
     length = episode_length or episode_length_of(config, env)
     mjcf = is_mjcf_env(env)
 

@@ -297,7 +297,7 @@ def train_and_log(config: PPOConfig | None = None, out_dir: str | os.PathLike = 
                        "(pip install wandb)")
     config = _resolve_config(config, out_dir, resume)
     # Unknown env, or an inline evaluation that cannot run: fail before writing.
-    base_env = environments.make_base_env(config.env, config.backend)
+    base_env = environments.make_base_env_from_config(config)
     check_inline(config, base_env, sharding.resolve_mesh(config))
     delay = inline_delay(config, base_env) if config.eval_inline else 0
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):

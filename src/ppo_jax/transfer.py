@@ -270,7 +270,7 @@ def compare(config: PPOConfig, policy: Callable[[jax.Array], jax.Array], *,
     Raises:
       UnsupportedTask: the env has no MJCF model or no native mapping.
     """
-    env = environments.make_base_env(config.env, config.backend)
+    env = environments.make_base_env_from_config(config)
     task = native_task(config, env)
     model, n_frames = native_model(env)
     length = episode_length or episode_length_of(config, env)
