@@ -1,0 +1,132 @@
+#!/usr/bin/env python3
+"""Brax's generalized step with Brax's masked-scan contact solver against ours (while loops).
+
+For each task on the generalized backend it builds the raw env with each `PPOConfig.solver_loop`
+(`ppo_jax.brax_pipeline`), and times a `lax.scan` of `--steps` vmapped `env.step` calls over
+`--num-envs` envs with uniform random actions: no wrappers, no policy, no learning. The
+programs compile side by side in threads, and the timed calls alternate between the loops, so
+that drifts in clock or load hit both alike; the rates are medians. It also reports the
+largest difference between the two loops' rewards over the scan (the iterates should agree)
+and, for Table 1 (`--table1-steps` env steps a task), the seconds of env stepping each loop
+would take over all the tasks given.
+
+    python scripts/bench_solver_loop.py --num-envs 64 --steps 20 \
+        --out benchmarks/solver_loop_cpu.json                  # CPU
+    python scripts/bench_solver_loop.py --out benchmarks/solver_loop_gpu.json   # GPU: 2,112 envs
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import jax
+import numpy as np
+
+from ppo_jax import environments
+from ppo_jax.config import SOLVER_LOOPS
+from ppo_jax.logging import write_json
+
+DEFAULT_TASKS = ("brax/halfcheetah", "brax/hopper", "brax/walker2d")  # Table 1's generalized
+
+
+def build(task: str, solver_loop: str, num_envs: int, steps: int):
+    """(compiled `start -> rewards [steps, num_envs]`, start states, compile seconds)."""
+    env = environments.make_base_env(task, "generalized", solver_loop)
+
+    def run(state, key):
+        def one(state, step_key):
+            state = jax.vmap(env.step)(state, environments.random_actions(env, step_key,
+                                                                            num_envs))
+            return state, state.reward
+
+        return jax.lax.scan(one, state, jax.random.split(key, steps))[1]
+
+    start = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), num_envs))
+    t = time.perf_counter()
+    compiled = jax.jit(run).lower(start, jax.random.PRNGKey(1)).compile()
+    return compiled, start, time.perf_counter() - t
+
+
+def bench(tasks: list[str], num_envs: int, steps: int, calls: int) -> list[dict]:
+    jobs = [(task, loop) for task in tasks for loop in SOLVER_LOOPS]
+    with ThreadPoolExecutor(len(jobs)) as pool:
+        built = dict(zip(jobs, pool.map(lambda job: build(*job, num_envs, steps), jobs),
+                         strict=True))
+    rewards = {job: np.asarray(built[job][0](built[job][1], jax.random.PRNGKey(1)))
+               for job in jobs}  # the first call, untimed
+    times: dict[tuple[str, str], list[float]] = {job: [] for job in jobs}
+    for _ in range(calls):
+        for job in jobs:
+            compiled, start, _ = built[job]
+            t = time.perf_counter()
+            jax.block_until_ready(compiled(start, jax.random.PRNGKey(1)))
+            times[job].append(time.perf_counter() - t)
+    rows = []
+    for task in tasks:
+        row = {"task": task, "backend": "generalized", "num_envs": num_envs, "steps": steps,
+               "max_reward_diff": float(np.abs(rewards[(task, "while")]
+                                               - rewards[(task, "scan")]).max())}
+        for loop in SOLVER_LOOPS:
+            median = statistics.median(times[(task, loop)])
+            row[loop] = {"sps": num_envs * steps / median, "median_s": median,
+                         "times_s": times[(task, loop)], "compile_s": built[(task, loop)][2]}
+        row["while_over_scan"] = row["while"]["sps"] / row["scan"]["sps"]
+        rows.append(row)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--tasks", default=",".join(DEFAULT_TASKS),
+                        help="comma-separated Brax env names (default: %(default)s)")
+    parser.add_argument("--num-envs", type=int, default=2112,
+                        help="vmapped envs (default: Table 1's 33 runs x 64 actors = 2112)")
+    parser.add_argument("--steps", type=int, default=200, help="env steps per timed call")
+    parser.add_argument("--calls", type=int, default=3, help="timed calls per loop")
+    parser.add_argument("--table1-steps", type=float, default=33e6,
+                        help="env steps a task for the Table 1 estimate (default: 33 runs x 1M)")
+    parser.add_argument("--out", default="benchmarks/solver_loop.json")
+    args = parser.parse_args(argv)
+    for flag, value in (("--num-envs", args.num_envs), ("--steps", args.steps),
+                        ("--calls", args.calls), ("--table1-steps", args.table1_steps)):
+        if value < 1:
+            parser.error(f"{flag}: must be a positive number, got {value}")
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    if not tasks:
+        parser.error("--tasks: name at least one env")
+    for task in tasks:
+        try:
+            base, _ = environments.check_env_name(task, "generalized")
+        except ValueError as error:
+            parser.error(f"--tasks: {str(error).removeprefix('env: ')}")
+        name = base.removeprefix(environments.BRAX_PREFIX)
+        if name == base or name in environments.BRAX_REPLACED_BY_OURS:
+            parser.error(f"--tasks: {task!r} is not one of Brax's own envs, which alone have "
+                         "a generalized backend")
+    rows = bench(tasks, args.num_envs, args.steps, args.calls)
+    for row in rows:
+        print(f"{row['task']}: " + ", ".join(
+            f"{loop} {row[loop]['sps']:,.0f} steps/s (compile {row[loop]['compile_s']:.1f} s)"
+            for loop in SOLVER_LOOPS)
+            + f"; while/scan {row['while_over_scan']:.2f}; max |reward diff| "
+            f"{row['max_reward_diff']:.3g}", flush=True)
+    table1 = {loop: sum(args.table1_steps / row[loop]["sps"] for row in rows)
+              for loop in SOLVER_LOOPS}
+    pick = min(table1, key=table1.get)
+    print("env stepping for Table 1 over these tasks: " + ", ".join(
+        f"{loop} {seconds:.0f} s" for loop, seconds in table1.items()) + f"; faster: {pick}")
+    report = {"device": jax.devices()[0].device_kind, "platform": jax.default_backend(),
+              "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+              "jax": jax.__version__, "rows": rows, "table1_env_seconds": table1,
+              "faster": pick}
+    write_json(args.out, report)
+    print(f"wrote {args.out} ({report['platform']}: {report['device']})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
