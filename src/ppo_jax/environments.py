@@ -32,7 +32,7 @@ from brax.envs.base import Env, State, Wrapper
 
 from ppo_jax import brax_pipeline
 from ppo_jax import envs as own_envs
-from ppo_jax.config import BACKENDS
+from ppo_jax.config import BACKENDS, PPOConfig
 
 BRAX_PREFIX = "brax/"
 BRAX_DEFAULT_EPISODE_LENGTH = 1000
@@ -88,7 +88,8 @@ def check_env_name(name: str, backend: str | None = None) -> tuple[str, str | No
     return base, backend
 
 
-def make_base_env(name: str, backend: str | None = None, solver_loop: str = "scan") -> Env:
+def make_base_env(name: str, backend: str | None = None,
+                  solver_loop: str = PPOConfig.solver_loop) -> Env:
     """The raw env by name, without our wrappers. `solver_loop` ("scan" or "while") picks how
     a Brax env on the generalized backend runs its contact solver (`brax_pipeline`); other
     envs ignore it.
@@ -151,7 +152,7 @@ def random_actions(env: Env, key: jax.Array, batch: int) -> jax.Array:
 
 def make_env(name: str, *, backend: str | None = None, episode_length: int | None = None,
              reset: str = "random", nan_termination: bool = True,
-             solver_loop: str = "scan") -> Env:
+             solver_loop: str = PPOConfig.solver_loop) -> Env:
     """The env `name` inside our wrapper stack (see the module docstring)."""
     env = make_base_env(name, backend, solver_loop)
     length = episode_length or default_episode_length(env)
