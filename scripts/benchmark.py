@@ -218,20 +218,21 @@ def _first_episode_return(env, act, params, key, num_envs: int, episode_length: 
     return jnp.mean(total)
 
 
-def _raw_env(row: Row):
-    from brax import envs as brax_envs
+def _raw_env(row: Row, solver_loop: str = "scan"):
+    """The row's raw Brax env; `solver_loop` as `PPOConfig.solver_loop` ("scan": Brax's own)."""
+    from ppo_jax import environments
 
-    return brax_envs.get_environment(row.env, backend=row.backend)
+    return environments.make_base_env(f"brax/{row.env}", row.backend, solver_loop)
 
 
-def measure_raw(row: Row, rec: _Recorder, budget_end: float) -> None:
+def measure_raw(row: Row, rec: _Recorder, budget_end: float, solver_loop: str) -> None:
     """Raw env-step rate: scan of vmapped env.step, uniform random actions in the env's
-    action range ([-1, 1] for Brax's envs)."""
+    action range ([-1, 1] for Brax's envs), with our preset's solver loop."""
     import jax
 
     from ppo_jax import environments
 
-    env = _raw_env(row)
+    env = _raw_env(row, solver_loop)
     keys = jax.random.split(jax.random.PRNGKey(1), row.num_envs)
     state = jax.jit(jax.vmap(env.reset))(keys)
 
@@ -349,7 +350,8 @@ def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) ->
             # None where no episode ended in the timed iterations (the mean is NaN)
             ours_train_return=(r["episode_return"] if math.isfinite(r["episode_return"])
                                else None),
-            steps_per_iteration=config.batch_size, reset=config.reset)
+            steps_per_iteration=config.batch_size, reset=config.reset,
+            solver_loop=config.solver_loop)
     _log(f"ours {row.name}: {r['sps']:,.0f} steps/s, compile {r['compile_s']:.1f} s, "
          f"first iteration {r['first_done'] - launched:.1f} s after launch")
 
@@ -357,7 +359,7 @@ def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) ->
         return budget_end - _now()
 
     try:
-        measure_raw(row, rec, budget_end)
+        measure_raw(row, rec, budget_end, config.solver_loop)
     except Exception as exc:  # noqa: BLE001 - record and go on
         rec.error("raw", exc)
     # An optional measurement costs about one compile of the env step.
@@ -365,7 +367,7 @@ def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) ->
 
     if row.evaluate and remaining() > cost:
         try:
-            env = _raw_env(row)
+            env = _raw_env(row, config.solver_loop)
             networks = make_networks(config, env.action_size)
             low, high = environments.action_range(env)
 
@@ -487,7 +489,7 @@ def worker_brax(row: Row, rec: _Recorder, launched: float, budget_end: float,
             rec.set(brax_sps=steps_per_iteration / float(np.mean(later)),
                     brax_compile_s=progress[0][3] - float(np.mean(later)))
 
-    env = _raw_env(row)
+    env = _raw_env(row)  # Brax's own step, as a user of its trainer gets it
     t = time.perf_counter()
     # One training step per Brax "epoch" so that progress_fn times every iteration; evals
     # off during training (ours runs none either); one evaluation afterwards.
@@ -793,6 +795,9 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
                 notes.append(f"reset=\"{mode}\": ours/raw {r[f'ours_{mode}_over_raw']:.2f}"
                              + (f", ours/Brax {r[f'ours_{mode}_over_brax']:.2f}"
                                 if r.get(f"ours_{mode}_over_brax") is not None else ""))
+        if r.get("solver_loop") == "while" and r["backend"] == "generalized":
+            notes.append("ours and raw: the contact solver as while loops (solver_loop); "
+                         "Brax's trainer: Brax's own step")
         if r.get("note"):
             notes.append(r["note"])
         if r.get("ours_over_brax") is not None and not tiny:
