@@ -8,7 +8,11 @@ programs compile side by side in threads, and the timed calls alternate between 
 that drifts in clock or load hit both alike; the rates are medians. It also reports the
 largest difference between the two loops' rewards over the scan (the iterates should agree)
 and, for Table 1 (`--table1-steps` env steps a task), the seconds of env stepping each loop
-would take over all the tasks given.
+would take over all the tasks given. `--passes STEPS` also counts how many passes the while
+loops make per physics step (a vmapped while loop runs as many as the batch's slowest env
+needs; Brax's scans always run their bound): the solver's outer loop (at most
+`solver_iterations - 1`) and its line search (at most `solver_maxls`). The count calls back
+to the host once per env and loop, so keep it to a CPU and a small batch.
 
     python scripts/bench_solver_loop.py --num-envs 64 --steps 20 \
         --out benchmarks/solver_loop_cpu.json                  # CPU
@@ -79,6 +83,49 @@ def bench(tasks: list[str], num_envs: int, steps: int, calls: int) -> list[dict]
     return rows
 
 
+def count_passes(task: str, num_envs: int, steps: int) -> dict[str, dict]:
+    """Passes of each of the solver's while loops per physics step, the batch's largest (what a
+    vmapped while loop runs), over `steps` random-action steps of `num_envs` envs. Brax's
+    scan runs every loop to its bound. Counting wraps jaxopt's private `_while_loop_lax` while
+    this function traces, and restores it after."""
+    import jax.numpy as jnp
+    from jaxopt._src import loop as jaxopt_loop
+
+    counts: dict[int, list[np.ndarray]] = {}
+    original = jaxopt_loop._while_loop_lax
+
+    def counted(cond_fun, body_fun, init_val, maxiter):
+        def cond(carry):
+            return jnp.logical_and(cond_fun(carry[1]), carry[0] < maxiter)
+
+        passes, value = jax.lax.while_loop(cond, lambda c: (c[0] + 1, body_fun(c[1])),
+                                           (0, init_val))
+        # Under vmap the callback runs once per env, in env order.
+        jax.debug.callback(lambda p: counts.setdefault(maxiter, []).append(np.asarray(p)),
+                           passes)
+        return value
+
+    env = environments.make_base_env(task, "generalized", "while")
+    jaxopt_loop._while_loop_lax = counted
+    try:
+        step = jax.jit(lambda state, key: jax.vmap(env.step)(
+            state, environments.random_actions(env, key, num_envs)))
+        state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), num_envs))
+        for key in jax.random.split(jax.random.PRNGKey(1), steps):
+            state = step(state, key)
+        jax.block_until_ready(state)
+        jax.effects_barrier()
+    finally:
+        jaxopt_loop._while_loop_lax = original
+    result = {}
+    for bound, values in sorted(counts.items()):
+        largest = np.stack(values).reshape(-1, num_envs).max(axis=1)
+        result[f"at most {bound}"] = {"runs": int(largest.size), "mean": float(largest.mean()),
+                                      "max": int(largest.max()),
+                                      "histogram": np.bincount(largest).tolist()}
+    return result
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--tasks", default=",".join(DEFAULT_TASKS),
@@ -89,8 +136,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--calls", type=int, default=3, help="timed calls per loop")
     parser.add_argument("--table1-steps", type=float, default=33e6,
                         help="env steps a task for the Table 1 estimate (default: 33 runs x 1M)")
+    parser.add_argument("--passes", type=int, metavar="STEPS", default=0,
+                        help="also count the while loops' passes (the batch's largest) over "
+                        "this many env steps, one jitted step at a time (default 0: no count)")
     parser.add_argument("--out", default="benchmarks/solver_loop.json")
     args = parser.parse_args(argv)
+    if args.passes < 0:
+        parser.error(f"--passes: must be 0 or more, got {args.passes}")
     for flag, value in (("--num-envs", args.num_envs), ("--steps", args.steps),
                         ("--calls", args.calls), ("--table1-steps", args.table1_steps)):
         if value < 1:
@@ -108,6 +160,12 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--tasks: {task!r} is not one of Brax's own envs, which alone have "
                          "a generalized backend")
     rows = bench(tasks, args.num_envs, args.steps, args.calls)
+    if args.passes > 0:
+        for row in rows:
+            row["while_passes"] = count_passes(row["task"], args.num_envs, args.passes)
+            print(f"{row['task']}: passes per physics step, the batch's largest: " + "; ".join(
+                f"{bound}: mean {c['mean']:.1f}, max {c['max']}"
+                for bound, c in row["while_passes"].items()), flush=True)
     for row in rows:
         print(f"{row['task']}: " + ", ".join(
             f"{loop} {row[loop]['sps']:,.0f} steps/s (compile {row[loop]['compile_s']:.1f} s)"
