@@ -3,9 +3,10 @@
 
 For each task on the generalized backend it builds the raw env with each `PPOConfig.solver_loop`
 (`ppo_jax.brax_pipeline`), and times a `lax.scan` of `--steps` vmapped `env.step` calls over
-`--num-envs` envs with uniform random actions: no wrappers, no policy, no learning. The
-programs compile side by side in threads, and the timed calls alternate between the loops, so
-that drifts in clock or load hit both alike; the rates are medians. It also reports the
+`--num-envs` envs with uniform random actions: no wrappers, no policy, no learning. One task
+at a time (each prints as it finishes), its two programs compile side by side in threads and
+its timed calls alternate between the loops, so that drifts in clock or load hit both alike;
+the rates are medians. It also reports the
 largest difference between the two loops' rewards over the scan (the iterates should agree)
 and, for Table 1 (`--table1-steps` env steps a task), the seconds of env stepping each loop
 would take over all the tasks given. `--passes STEPS` also counts how many passes the while
@@ -52,35 +53,40 @@ def build(task: str, solver_loop: str, num_envs: int, steps: int):
     start = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), num_envs))
     t = time.perf_counter()
     compiled = jax.jit(run).lower(start, jax.random.PRNGKey(1)).compile()
-    return compiled, start, time.perf_counter() - t
+    seconds = time.perf_counter() - t
+    print(f"{task} {solver_loop}: compiled in {seconds:.1f} s", flush=True)
+    return compiled, start, seconds
 
 
-def bench(tasks: list[str], num_envs: int, steps: int, calls: int) -> list[dict]:
-    jobs = [(task, loop) for task in tasks for loop in SOLVER_LOOPS]
-    with ThreadPoolExecutor(len(jobs)) as pool:
-        built = dict(zip(jobs, pool.map(lambda job: build(*job, num_envs, steps), jobs),
-                         strict=True))
-    rewards = {job: np.asarray(built[job][0](built[job][1], jax.random.PRNGKey(1)))
-               for job in jobs}  # the first call, untimed
-    times: dict[tuple[str, str], list[float]] = {job: [] for job in jobs}
+def bench_task(task: str, num_envs: int, steps: int, calls: int) -> dict:
+    """One task's row: both loops compiled side by side, then timed in alternating calls."""
+    with ThreadPoolExecutor(len(SOLVER_LOOPS)) as pool:
+        built = dict(zip(SOLVER_LOOPS, pool.map(lambda loop: build(task, loop, num_envs, steps),
+                                                SOLVER_LOOPS), strict=True))
+    rewards = {}
+    for loop, (compiled, start, _) in built.items():  # the first call, untimed
+        t = time.perf_counter()
+        rewards[loop] = np.asarray(compiled(start, jax.random.PRNGKey(1)))
+        print(f"{task} {loop}: first call {time.perf_counter() - t:.1f} s", flush=True)
+    times: dict[str, list[float]] = {loop: [] for loop in SOLVER_LOOPS}
     for _ in range(calls):
-        for job in jobs:
-            compiled, start, _ = built[job]
+        for loop, (compiled, start, _) in built.items():
             t = time.perf_counter()
             jax.block_until_ready(compiled(start, jax.random.PRNGKey(1)))
-            times[job].append(time.perf_counter() - t)
-    rows = []
-    for task in tasks:
-        row = {"task": task, "backend": "generalized", "num_envs": num_envs, "steps": steps,
-               "max_reward_diff": float(np.abs(rewards[(task, "while")]
-                                               - rewards[(task, "scan")]).max())}
-        for loop in SOLVER_LOOPS:
-            median = statistics.median(times[(task, loop)])
-            row[loop] = {"sps": num_envs * steps / median, "median_s": median,
-                         "times_s": times[(task, loop)], "compile_s": built[(task, loop)][2]}
-        row["while_over_scan"] = row["while"]["sps"] / row["scan"]["sps"]
-        rows.append(row)
-    return rows
+            times[loop].append(time.perf_counter() - t)
+    row = {"task": task, "backend": "generalized", "num_envs": num_envs, "steps": steps,
+           "max_reward_diff": float(np.abs(rewards["while"] - rewards["scan"]).max())}
+    for loop in SOLVER_LOOPS:
+        median = statistics.median(times[loop])
+        row[loop] = {"sps": num_envs * steps / median, "median_s": median,
+                     "times_s": times[loop], "compile_s": built[loop][2]}
+    row["while_over_scan"] = row["while"]["sps"] / row["scan"]["sps"]
+    print(f"{task}: " + ", ".join(
+        f"{loop} {row[loop]['sps']:,.0f} steps/s (compile {row[loop]['compile_s']:.1f} s)"
+        for loop in SOLVER_LOOPS)
+        + f"; while/scan {row['while_over_scan']:.2f}; max |reward diff| "
+        f"{row['max_reward_diff']:.3g}", flush=True)
+    return row
 
 
 def count_passes(task: str, num_envs: int, steps: int) -> dict[str, dict]:
@@ -159,19 +165,13 @@ def main(argv: list[str] | None = None) -> int:
         if name == base or name in environments.BRAX_REPLACED_BY_OURS:
             parser.error(f"--tasks: {task!r} is not one of Brax's own envs, which alone have "
                          "a generalized backend")
-    rows = bench(tasks, args.num_envs, args.steps, args.calls)
+    rows = [bench_task(task, args.num_envs, args.steps, args.calls) for task in tasks]
     if args.passes > 0:
         for row in rows:
             row["while_passes"] = count_passes(row["task"], args.num_envs, args.passes)
             print(f"{row['task']}: passes per physics step, the batch's largest: " + "; ".join(
                 f"{bound}: mean {c['mean']:.1f}, max {c['max']}"
                 for bound, c in row["while_passes"].items()), flush=True)
-    for row in rows:
-        print(f"{row['task']}: " + ", ".join(
-            f"{loop} {row[loop]['sps']:,.0f} steps/s (compile {row[loop]['compile_s']:.1f} s)"
-            for loop in SOLVER_LOOPS)
-            + f"; while/scan {row['while_over_scan']:.2f}; max |reward diff| "
-            f"{row['max_reward_diff']:.3g}", flush=True)
     table1 = {loop: sum(args.table1_steps / row[loop]["sps"] for row in rows)
               for loop in SOLVER_LOOPS}
     pick = min(table1, key=table1.get)
