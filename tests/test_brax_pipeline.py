@@ -41,7 +41,8 @@ def test_while_loop_solver_follows_brax_own_step(name):
     assert while_env._pipeline is WHILE_LOOP_PIPELINE
     # The solver has work to do: contacts push back on some step of the rollout.
     assert np.abs(np.asarray(brax_run[2])).max() > 1e-3
-    for theirs, mine, what in zip(brax_run, ours, ("q", "qd", "qf_constraint", "obs", "reward")):
+    names = ("q", "qd", "qf_constraint", "obs", "reward")
+    for theirs, mine, what in zip(brax_run, ours, names, strict=True):
         np.testing.assert_allclose(np.asarray(mine), np.asarray(theirs), rtol=1e-5, atol=1e-5,
                                    err_msg=what)
 

@@ -575,6 +575,7 @@ def test_unknown_task_exits_2_naming_it(task, tmp_path, capsys):
     (["--episode-length-for", "brax/hopper=0"],
      "--episode-length-for: brax/hopper=0: must be positive"),
     (["--sgd-unroll", "0"], "--sgd-unroll: must be a positive integer, got 0"),
+    (["--solver-loop", "fast"], "--solver-loop: invalid choice: 'fast'"),
 ])
 def test_bad_per_task_options_exit_2_naming_them(argv, message, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -720,3 +721,12 @@ def test_programs_are_traced_without_reading_back_from_the_target_device(task, t
         assert r[f"{kind} on target, host True"] and r[f"{kind} on target, host False"], r
     assert r["random returns, host True"] == r["random returns, host False"]
     assert r["table1 scores, host True"] == r["table1 scores, host False"]
+
+
+def test_speed_knobs_reach_the_task_configs():
+    args = repro.parse_args(["--solver-loop", "while", "--sgd-unroll", "4", "--out", "unused"])
+    spec = repro.make_spec(args, "brax/hopper")
+    config = repro.task_config(spec, **repro.speed_knobs(args))
+    assert (config.solver_loop, config.sgd_unroll) == ("while", 4)
+    default = repro.parse_args(["--out", "unused"])
+    assert repro.speed_knobs(default) == dict(sgd_unroll=1, solver_loop="scan")
