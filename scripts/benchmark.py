@@ -218,7 +218,7 @@ def _first_episode_return(env, act, params, key, num_envs: int, episode_length: 
     return jnp.mean(total)
 
 
-def _raw_env(row: Row, solver_loop: str = "scan"):
+def _raw_env(row: Row, solver_loop: str):
     """The row's raw Brax env; `solver_loop` as `PPOConfig.solver_loop` ("scan": Brax's own)."""
     from ppo_jax import environments
 
@@ -395,7 +395,8 @@ def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) ->
             rng = np.random.default_rng(0)
             shape = (config.unroll_length, config.num_envs)
             obs_dim = state.env_state.obs.shape[-1]
-            action_dim = _raw_env(row).action_size  # (a state-dependent std has no log_std)
+            # From the env: a state-dependent std has no log_std to read it from.
+            action_dim = _raw_env(row, config.solver_loop).action_size
 
             def normal(*dims):
                 return rng.standard_normal(shape + dims).astype(np.float32)
@@ -489,7 +490,7 @@ def worker_brax(row: Row, rec: _Recorder, launched: float, budget_end: float,
             rec.set(brax_sps=steps_per_iteration / float(np.mean(later)),
                     brax_compile_s=progress[0][3] - float(np.mean(later)))
 
-    env = _raw_env(row)  # Brax's own step, as a user of its trainer gets it
+    env = _raw_env(row, "scan")  # Brax's own step, as a user of its trainer gets it
     t = time.perf_counter()
     # One training step per Brax "epoch" so that progress_fn times every iteration; evals
     # off during training (ours runs none either); one evaluation afterwards.
