@@ -73,10 +73,12 @@ class Row:
     eval_envs: int = 128
     ours_budget_s: float = 200.0
     brax_budget_s: float = 150.0
+    solver_loop: str | None = None  # ours and raw on generalized; None: the preset's
 
     @property
     def name(self) -> str:
-        return f"{self.env}/{self.backend}/{self.num_envs}"
+        loop = f"/{self.solver_loop}" if self.solver_loop not in (None, "scan") else ""
+        return f"{self.env}/{self.backend}/{self.num_envs}{loop}"
 
 
 # Brax's published settings at 4096 envs: Ant exactly; HalfCheetah and Humanoid moved from
@@ -151,6 +153,8 @@ def _ppo_settings(row: Row) -> dict[str, Any]:
         settings["num_minibatches"] = row.num_minibatches
     if row.num_epochs is not None:
         settings["num_epochs"] = row.num_epochs
+    if row.solver_loop is not None:
+        settings["solver_loop"] = row.solver_loop
     return settings
 
 
@@ -725,7 +729,8 @@ def _fmt(value: Any, spec: str = ",.0f") -> str:
 
 
 COLUMNS = [
-    ("env", "env", None), ("backend", "backend", None), ("num_envs", "envs", "d"),
+    ("env", "env", None), ("backend", "backend", None), ("solver_loop", "solver loop", None),
+    ("num_envs", "envs", "d"),
     ("raw_sps", "raw SPS", ",.0f"), ("ours_sps", "ours SPS", ",.0f"),
     ("ours_over_raw", "ours/raw", ".2f"), ("reset", "ours reset", None),
     ("ours_rollout_sps", "ours rollout SPS", ",.0f"),
@@ -745,7 +750,8 @@ def summary_table(results: list[dict[str, Any]]) -> str:
     header = "| " + " | ".join(c[1] for c in COLUMNS) + " |"
     lines = [header, "|" + "---|" * len(COLUMNS)]
     for r in results:
-        cells = [str(r.get(k, "-")) if spec is None else _fmt(r.get(k), spec)
+        shown = {**r, "solver_loop": _solver_loop(r) or "-"}
+        cells = [str(shown.get(k, "-")) if spec is None else _fmt(shown.get(k), spec)
                  for k, _, spec in COLUMNS]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -822,7 +828,10 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
                          + "), so this row is kept; that run is its `partial_rerun` in "
                          "results.json")
         if notes:
-            lines.append(f"- {r['env']}/{r['backend']}/{r['num_envs']}: " + "; ".join(notes))
+            loop = _solver_loop(r)
+            name = f"{r['env']}/{r['backend']}/{r['num_envs']}" + (
+                f" ({loop} loop)" if loop not in (None, "scan") else "")
+            lines.append(f"- {name}: " + "; ".join(notes))
     # Sections written by hand below the table (from the first "## " heading on) are kept.
     path = out_dir / ("RESULTS_tiny.md" if tiny else "RESULTS.md")
     old = path.read_text() if path.exists() else ""
@@ -830,8 +839,14 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
     path.write_text("\n".join(lines) + "\n" + ("\n" + kept if kept else ""))
 
 
-def _row_key(row: dict[str, Any]) -> tuple[str, str, int]:
-    return row["env"], row["backend"], row["num_envs"]
+def _solver_loop(row: dict[str, Any]) -> str | None:
+    """A generalized row's contact-solver loop (rows from before `solver_loop` existed ran
+    Brax's own scan); None on the other backends, which have no such choice."""
+    return (row.get("solver_loop") or "scan") if row["backend"] == "generalized" else None
+
+
+def _row_key(row: dict[str, Any]) -> tuple[str, str, int, str | None]:
+    return row["env"], row["backend"], row["num_envs"], _solver_loop(row)
 
 
 _FIGURES = ("raw_sps", "ours_sps", "brax_sps")
@@ -862,8 +877,9 @@ def profile(total: float, env_raw: float, sgd: float, acting: float | None
 
 
 def merge_rows(new: list[dict[str, Any]], old: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """`new` with the rows of `old` that it does not re-measure (same env, backend and
-    num_envs) appended, in `old`'s order; each keeps its own date and card.
+    """`new` with the rows of `old` that it does not re-measure (same env, backend,
+    num_envs and, on generalized, solver loop) appended, in `old`'s order; each keeps its
+    own date and card.
 
     A new row replaces the old one only if it measured every figure (raw, ours, Brax SPS)
     the old one has. One that measured less (its workers failed or ran out of time) leaves
@@ -884,6 +900,8 @@ def merge_rows(new: list[dict[str, Any]], old: list[dict[str, Any]]) -> list[dic
 
 
 def main(argv: list[str] | None = None) -> int:
+    from ppo_jax.config import SOLVER_LOOPS
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--gpu", action="store_true", help="the full table (default)")
@@ -894,10 +912,14 @@ def main(argv: list[str] | None = None) -> int:
                         "comma-separated, e.g. ant/mjx,ant/generalized")
     parser.add_argument("--quick", action="store_true", help="no evals, short timings")
     parser.add_argument("--no-brax", action="store_true", help="skip Brax's trainer")
+    parser.add_argument("--solver-loop", choices=SOLVER_LOOPS, default=None,
+                        help="generalized rows: our trainer's and the raw rate's contact-solver "
+                             "loop (default: the preset's); Brax's trainer keeps Brax's own "
+                             "step. A row with another loop is a row of its own")
     parser.add_argument("--merge", action="store_true", default=True,
                         help="(the default) keep the rows of OUT's results.json that this run "
-                             "does not re-measure (same env, backend, num_envs) or for which "
-                             "it measured nothing")
+                             "does not re-measure (same env, backend, num_envs, solver loop) "
+                             "or for which it measured nothing")
     parser.add_argument("--no-merge", dest="merge", action="store_false",
                         help="write OUT's files from this run's rows alone")
     parser.add_argument("--budget-s", type=float, default=None,
@@ -919,6 +941,9 @@ def main(argv: list[str] | None = None) -> int:
         rows = selected_rows(args)
     except ValueError as error:
         parser.error(str(error))
+    if args.solver_loop is not None:
+        rows = [dataclasses.replace(r, solver_loop=args.solver_loop)
+                if r.backend == "generalized" else r for r in rows]
     if not args.tiny and (backend := default_backend()) not in ("gpu", "cuda", "rocm"):
         parser.error(f"--gpu: the GPU table needs a GPU, and JAX's default backend here is "
                      f"{backend}; --tiny runs the same code at toy sizes on the CPU")

@@ -267,8 +267,30 @@ def test_benchmark_merge_keeps_unmeasured_rows_and_the_hand_written_sections(tmp
     benchmark.write_results(merged, tmp_path, tiny=False)
     text = (tmp_path / "RESULTS.md").read_text()
     assert "old table" not in text and text.endswith("## Notes by hand\nkept\n"), text
-    assert "| ant | mjx | 8 |" in text and "| ant | generalized | 8 |" in text
+    assert "| ant | mjx | - | 8 |" in text and "| ant | generalized | scan | 8 |" in text
     assert json.loads((tmp_path / "results.json").read_text()) == merged
+
+
+def test_benchmark_a_row_with_the_while_solver_loop_is_a_row_of_its_own(tmp_path, monkeypatch):
+    benchmark = _script("benchmark")
+    old = {"env": "ant", "backend": "generalized", "num_envs": 8, "ours_sps": 1.0,
+           "date": "old", "device": "cpu", "versions": {}}  # before solver_loop: scan
+    new = {**old, "ours_sps": 2.0, "date": "new", "solver_loop": "while"}
+    merged = benchmark.merge_rows([new], [old])
+    assert merged == [new, old]
+    assert benchmark.merge_rows([{**new, "solver_loop": "scan"}], [old])[0]["date"] == "new"
+    benchmark.write_results(merged, tmp_path, tiny=False)
+    text = (tmp_path / "RESULTS.md").read_text()
+    assert "| ant | generalized | while | 8 |" in text
+    assert "| ant | generalized | scan | 8 |" in text
+    assert "- ant/generalized/8 (while loop): ours and raw: the contact solver" in text
+    # --solver-loop reaches the generalized rows' configs and leaves the mjx rows alone.
+    seen = []
+    monkeypatch.setattr(benchmark, "run_parent", lambda args, rows: seen.extend(rows) or 0)
+    monkeypatch.setattr(benchmark, "default_backend", lambda: "gpu")
+    assert benchmark.main(["--rows", "ant/generalized,ant/mjx", "--solver-loop", "while"]) == 0
+    assert {r.name: benchmark._ours_config(r).solver_loop for r in seen} == {
+        "ant/generalized/4096/while": "while", "ant/mjx/4096": "scan"}
 
 
 def test_benchmark_merge_keeps_the_old_row_where_the_new_one_measured_less():
