@@ -4,10 +4,11 @@
 For each task on the generalized backend it builds the raw env with each `PPOConfig.solver_loop`
 (`ppo_jax.brax_pipeline`), and times a `lax.scan` of `--steps` vmapped `env.step` calls over
 `--num-envs` envs with uniform random actions: no wrappers, no policy, no learning. One task
-at a time (each prints as it finishes), its two programs compile side by side in threads and
-its timed calls alternate between the loops, so that drifts in clock or load hit both alike;
+at a time (each prints as it finishes), its programs compile side by side in threads and
+its timed calls alternate between the loops, so that drifts in clock or load hit all alike;
 the rates are medians. It also reports the
-largest difference between the two loops' rewards over the scan (the iterates should agree)
+largest difference between each of our loops' rewards and Brax's over the scan (the iterates
+should agree)
 and, for Table 1 (`--table1-steps` env steps a task), the seconds of env stepping each loop
 would take over all the tasks given. `--passes STEPS` also counts how many passes the while
 loops make per physics step (a vmapped while loop runs as many as the batch's slowest env
@@ -59,7 +60,7 @@ def build(task: str, solver_loop: str, num_envs: int, steps: int):
 
 
 def bench_task(task: str, num_envs: int, steps: int, calls: int) -> dict:
-    """One task's row: both loops compiled side by side, then timed in alternating calls."""
+    """One task's row: the loops compiled side by side, then timed in alternating calls."""
     with ThreadPoolExecutor(len(SOLVER_LOOPS)) as pool:
         built = dict(zip(SOLVER_LOOPS, pool.map(lambda loop: build(task, loop, num_envs, steps),
                                                 SOLVER_LOOPS), strict=True))
@@ -74,61 +75,61 @@ def bench_task(task: str, num_envs: int, steps: int, calls: int) -> dict:
             t = time.perf_counter()
             jax.block_until_ready(compiled(start, jax.random.PRNGKey(1)))
             times[loop].append(time.perf_counter() - t)
-    row = {"task": task, "backend": "generalized", "num_envs": num_envs, "steps": steps,
-           "max_reward_diff": float(np.abs(rewards["while"] - rewards["scan"]).max())}
+    row = {"task": task, "backend": "generalized", "num_envs": num_envs, "steps": steps}
     for loop in SOLVER_LOOPS:
         median = statistics.median(times[loop])
         row[loop] = {"sps": num_envs * steps / median, "median_s": median,
                      "times_s": times[loop], "compile_s": built[loop][2]}
-    row["while_over_scan"] = row["while"]["sps"] / row["scan"]["sps"]
+    ours = [loop for loop in SOLVER_LOOPS if loop != "scan"]
+    for loop in ours:
+        row[f"{loop}_over_scan"] = row[loop]["sps"] / row["scan"]["sps"]
+        row[f"{loop}_max_reward_diff"] = float(np.abs(rewards[loop] - rewards["scan"]).max())
     print(f"{task}: " + ", ".join(
         f"{loop} {row[loop]['sps']:,.0f} steps/s (compile {row[loop]['compile_s']:.1f} s)"
-        for loop in SOLVER_LOOPS)
-        + f"; while/scan {row['while_over_scan']:.2f}; max |reward diff| "
-        f"{row['max_reward_diff']:.3g}", flush=True)
+        for loop in SOLVER_LOOPS) + "; " + ", ".join(
+        f"{loop}/scan {row[f'{loop}_over_scan']:.2f} (max |reward diff| "
+        f"{row[f'{loop}_max_reward_diff']:.3g})" for loop in ours), flush=True)
     return row
 
 
 def count_passes(task: str, num_envs: int, steps: int) -> dict[str, dict]:
     """Passes of each of the solver's while loops per physics step, the batch's largest (what a
-    vmapped while loop runs), over `steps` random-action steps of `num_envs` envs. Brax's
-    scan runs every loop to its bound. Counting wraps jaxopt's private `_while_loop_lax` while
-    this function traces, and restores it after."""
-    import jax.numpy as jnp
-    from jaxopt._src import loop as jaxopt_loop
+    vmapped while loop runs), over `steps` random-action steps of `num_envs` envs with the
+    "while" loop: the solver's iterations after the first (at most `solver_iterations - 1`)
+    and each line search's trials after the first (at most `solver_maxls`). Brax's scans
+    always run their bound. The solver's `trace` hook reports to the host once per env and
+    loop, so keep this to a CPU and a small batch."""
+    import functools
+    import types
 
-    counts: dict[int, list[np.ndarray]] = {}
-    original = jaxopt_loop._while_loop_lax
+    from brax.generalized import pipeline as brax_generalized
 
-    def counted(cond_fun, body_fun, init_val, maxiter):
-        def cond(carry):
-            return jnp.logical_and(cond_fun(carry[1]), carry[0] < maxiter)
+    from ppo_jax import brax_pipeline
 
-        passes, value = jax.lax.while_loop(cond, lambda c: (c[0] + 1, body_fun(c[1])),
-                                           (0, init_val))
-        # Under vmap the callback runs once per env, in env order.
-        jax.debug.callback(lambda p: counts.setdefault(maxiter, []).append(np.asarray(p)),
-                           passes)
-        return value
+    seen: dict[str, list[np.ndarray]] = {"iterations": [], "trials": []}
 
-    env = environments.make_base_env(task, "generalized", "while")
-    jaxopt_loop._while_loop_lax = counted
-    try:
-        step = jax.jit(lambda state, key: jax.vmap(env.step)(
-            state, environments.random_actions(env, key, num_envs)))
-        state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), num_envs))
-        for key in jax.random.split(jax.random.PRNGKey(1), steps):
-            state = step(state, key)
-        jax.block_until_ready(state)
-        jax.effects_barrier()
-    finally:
-        jaxopt_loop._while_loop_lax = original
+    def trace(kind, value):  # under vmap: once per env, in env order
+        seen[kind].append(np.asarray(value))
+
+    env = environments.make_base_env(task, "generalized", "scan")
+    env._pipeline = types.SimpleNamespace(init=brax_generalized.init, step=functools.partial(
+        brax_pipeline.solver_step, parallel_line_search=False, trace=trace))
+    step = jax.jit(lambda state, key: jax.vmap(env.step)(
+        state, environments.random_actions(env, key, num_envs)))
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), num_envs))
+    for key in jax.random.split(jax.random.PRNGKey(1), steps):
+        state = step(state, key)
+    jax.block_until_ready(state)
+    jax.effects_barrier()
+    bounds = {"iterations": env.sys.solver_iterations - 1, "trials": env.sys.solver_maxls}
     result = {}
-    for bound, values in sorted(counts.items()):
+    for kind, values in seen.items():
         largest = np.stack(values).reshape(-1, num_envs).max(axis=1)
-        result[f"at most {bound}"] = {"runs": int(largest.size), "mean": float(largest.mean()),
-                                      "max": int(largest.max()),
-                                      "histogram": np.bincount(largest).tolist()}
+        if kind == "iterations":
+            largest = largest - 1  # the loop's passes: the first iteration runs before it
+        result[f"{kind} (at most {bounds[kind]})"] = {
+            "runs": int(largest.size), "mean": float(largest.mean()), "max": int(largest.max()),
+            "histogram": np.bincount(largest).tolist()}
     return result
 
 

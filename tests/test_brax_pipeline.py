@@ -2,18 +2,23 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
+import jax.numpy as jnp
+import jaxopt
 import numpy as np
 import pytest
 
 import ppo_jax
 from ppo_jax import brax_pipeline, environments
-from ppo_jax.brax_pipeline import WHILE_LOOP_PIPELINE
+from ppo_jax.brax_pipeline import PIPELINES
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning", "ignore::DeprecationWarning")
 SLOTS, STEPS = 4, 12
 
 
+@functools.cache
 def _trajectory(name: str, solver_loop: str):
     """Per step of a vmapped random-action rollout: q, qd, the constraint force, obs, reward."""
     env = environments.make_base_env(name, "generalized", solver_loop)
@@ -30,15 +35,16 @@ def _trajectory(name: str, solver_loop: str):
 
         return jax.lax.scan(one, state, jax.random.split(jax.random.key(1), STEPS))[1]
 
-    return env, run(jax.random.key(0))
+    return env, jax.device_get(run(jax.random.key(0)))
 
 
+@pytest.mark.parametrize("loop", ["while", "parallel"])
 @pytest.mark.parametrize("name", ["brax/hopper", "brax/halfcheetah"])
-def test_while_loop_solver_follows_brax_own_step(name):
+def test_our_solver_loops_follow_brax_own_step(name, loop):
     scan_env, brax_run = _trajectory(name, "scan")
-    while_env, ours = _trajectory(name, "while")
-    assert scan_env._pipeline is not WHILE_LOOP_PIPELINE
-    assert while_env._pipeline is WHILE_LOOP_PIPELINE
+    env, ours = _trajectory(name, loop)
+    assert scan_env._pipeline not in PIPELINES.values()
+    assert env._pipeline is PIPELINES[loop]
     # The solver has work to do: contacts push back on some step of the rollout.
     assert np.abs(np.asarray(brax_run[2])).max() > 1e-3
     names = ("q", "qd", "qf_constraint", "obs", "reward")
@@ -47,21 +53,52 @@ def test_while_loop_solver_follows_brax_own_step(name):
                                    err_msg=what)
 
 
+@pytest.mark.parametrize("maxls", [0, 1, 15, 50])
+def test_projected_fista_matches_jaxopt_projected_gradient(maxls):
+    """On random non-negative least-squares problems, as Brax's solver poses them, and with
+    few and many line-search trials: both line searches give jaxopt's solution."""
+    rng = np.random.default_rng(maxls)
+    for size in (1, 3, 12):
+        m = rng.standard_normal((size, size)).astype(np.float32)
+        a = jnp.asarray(m @ m.T + 0.1 * np.eye(size, dtype=np.float32)) * 10.0
+        b = jnp.asarray(rng.standard_normal(size).astype(np.float32))
+
+        def objective(x, a=a, b=b):
+            residual = a @ x + b
+            return jnp.sum(0.5 * residual**2)
+
+        # Brax's solver: jaxopt's defaults with implicit_diff=False (scanned loops).
+        theirs = jaxopt.ProjectedGradient(
+            objective, jaxopt.projection.projection_non_negative, maxiter=4,
+            implicit_diff=False, maxls=maxls).run(jnp.zeros(size)).params
+        for parallel in (False, True):
+            mine = jax.jit(functools.partial(
+                brax_pipeline.projected_fista, objective, maxiter=4, maxls=maxls,
+                parallel_line_search=parallel))(jnp.zeros(size))
+            assert (np.asarray(mine) >= 0).all()
+            np.testing.assert_allclose(np.asarray(mine), np.asarray(theirs), rtol=1e-5,
+                                       atol=1e-6, err_msg=f"size {size}, parallel {parallel}")
+    with pytest.raises(ValueError, match="maxiter must be >= 1"):
+        brax_pipeline.projected_fista(objective, jnp.zeros(1), maxiter=0, maxls=1,
+                                      parallel_line_search=False)
+
+
 def test_solver_loop_leaves_other_backends_and_own_envs_alone():
     # An env on the mjx backend keeps its pipeline; so does anything that is not a Brax
     # PipelineEnv (no `_pipeline` at all).
     mjx = environments.make_base_env("brax/inverted_pendulum", "mjx", "while")
-    assert mjx._pipeline is not WHILE_LOOP_PIPELINE
+    assert mjx._pipeline not in PIPELINES.values()
     own = environments.make_base_env("pendulum", None, "while")
     assert getattr(own, "_pipeline", None) is None
 
 
-def test_config_picks_the_solver_loop():
-    config = ppo_jax.make_config(env="brax/hopper", solver_loop="while")
-    assert environments.make_env_from_config(config).unwrapped._pipeline is WHILE_LOOP_PIPELINE
-    assert environments.make_base_env_from_config(config)._pipeline is WHILE_LOOP_PIPELINE
+@pytest.mark.parametrize("loop", ["while", "parallel"])
+def test_config_picks_the_solver_loop(loop):
+    config = ppo_jax.make_config(env="brax/hopper", solver_loop=loop)
+    assert environments.make_env_from_config(config).unwrapped._pipeline is PIPELINES[loop]
+    assert environments.make_base_env_from_config(config)._pipeline is PIPELINES[loop]
     default = ppo_jax.make_config(env="brax/hopper")
-    assert environments.make_base_env_from_config(default)._pipeline is not WHILE_LOOP_PIPELINE
+    assert environments.make_base_env_from_config(default)._pipeline not in PIPELINES.values()
 
 
 def test_unknown_solver_loop_is_a_clear_error():

@@ -1,4 +1,4 @@
-"""Brax's `generalized` physics step with its contact solver run as a while loop.
+"""Brax's `generalized` physics step with its contact solver's loops as while loops.
 
 Brax's generalized pipeline solves each physics step's contact and joint-limit constraints
 with jaxopt's projected gradient (FISTA with a backtracking line search): at most
@@ -6,23 +6,33 @@ with jaxopt's projected gradient (FISTA with a backtracking line search): at mos
 trials. Brax builds the solver with `implicit_diff=False`, under which jaxopt runs both loops
 as fixed-length scans whose finished iterations are no-ops. In a vmapped program those no-ops
 are computed anyway (the branch becomes a select), so every physics step pays for
-`solver_iterations * solver_maxls` line-search trials whatever the envs need: 4 x 50 for
-HalfCheetah, 4 x 15 for Hopper, Walker2d and Ant.
+`solver_iterations * solver_maxls` line-search trials one after another, whatever the envs
+need: 4 x 50 for HalfCheetah, 4 x 15 for Hopper, Walker2d and Ant.
 
-`while_loop_step` is the same step with both loops as `lax.while_loop`, which a vmapped program
-runs until the last env in the batch has finished. The iterates are the same (the tests compare
-trajectories against Brax's step); what is lost is reverse-mode differentiation through the
-physics, which PPO never takes. `use_solver_loop(env, "while")` installs it on a built Brax env.
+`solver_step` is the same step with the same solver written out here
+(`projected_fista`), its iterations a `lax.while_loop` that a vmapped program runs until the
+last env of the batch has finished, and its line search in one of two forms:
+
+- "while": the trials one after another in a `lax.while_loop`, stopping at the first one
+  accepted (fewest operations; on a CPU the faster);
+- "parallel": all `maxls + 1` trial points computed at once as one batch and the first
+  accepted one taken (more arithmetic, but a fixed handful of operations instead of a loop
+  of up to `maxls` small steps: the form meant for GPUs, where such steps are latency-bound).
+
+Both pick the iterate Brax's solver picks (the tests compare trajectories against Brax's
+step). What is lost is reverse-mode differentiation through the physics, which PPO never
+takes. `use_solver_loop(env, loop)` installs the step on a built Brax env.
 """
 
 from __future__ import annotations
 
+import functools
 import types
+from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
-import jaxopt
 from brax import actuator, contact, kinematics
 from brax.generalized import constraint, dynamics, integrator, mass
 from brax.generalized import pipeline as brax_generalized
@@ -30,9 +40,89 @@ from brax.generalized import pipeline as brax_generalized
 from ppo_jax.config import SOLVER_LOOPS
 
 
-def constraint_force(sys: Any, state: Any) -> jax.Array:
+def projected_fista(fun: Callable[[jax.Array], jax.Array], x0: jax.Array, *, maxiter: int,
+                    maxls: int, parallel_line_search: bool, tol: float = 1e-3,
+                    decrease_factor: float = 0.5,
+                    trace: Callable[[str, Any], None] | None = None) -> jax.Array:
+    """Minimise `fun` over x >= 0 from `x0`, as `jaxopt.ProjectedGradient(fun,
+    projection_non_negative, maxiter=maxiter, maxls=maxls, tol=tol)` does with its defaults
+    (FISTA acceleration, a backtracking line search that halves the step, the step grown
+    again after each iteration and reset to 1 below 1e-6; stop once the iterates move less
+    than `tol` per unit step), with the same operations in the same order, so the iterates
+    match. The iterations run as a `lax.while_loop`; `parallel_line_search` computes all the
+    line search's trials at once instead of one after another.
+
+    `trace`, a diagnostic, is called from the compiled program (`jax.debug.callback`; under
+    `vmap`, once per env) with ("trials", k) after every line search, k the trials beyond the
+    first it took (0 to `maxls`), and with ("iterations", n) once the solver has stopped."""
+    if maxiter < 1 or maxls < 0:
+        raise ValueError(f"projected_fista: maxiter must be >= 1 and maxls >= 0, got "
+                         f"{maxiter} and {maxls}")
+    eps = jnp.finfo(x0.dtype).eps
+    value_and_grad = jax.value_and_grad(fun)
+
+    def trial(y, grad, step):  # the projected gradient step from y
+        return jax.nn.relu(y + (-step) * grad)
+
+    def rejected(y, fy, grad, x, step):  # not a sufficient decrease (jaxopt's test)
+        diff = x - y
+        decrease = step * (fun(x) - fy)
+        bound = (step * jnp.vdot(diff, grad, precision=jax.lax.Precision.HIGHEST)
+                 + 0.5 * jnp.sum(jnp.square(diff)))
+        return decrease > bound + eps
+
+    def line_search_while(y, fy, grad, step):
+        def cond(carry):
+            k, x, step = carry
+            return jnp.logical_and(rejected(y, fy, grad, x, step), k <= maxls - 1)
+
+        def body(carry):
+            k, _, step = carry
+            step = step * decrease_factor
+            return k + 1, trial(y, grad, step), step
+
+        k, x, step = jax.lax.while_loop(cond, body, (0, trial(y, grad, step), step))
+        return x, step, k
+
+    def line_search_parallel(y, fy, grad, step):
+        steps = [step]
+        for _ in range(maxls):  # the same products the sequential search forms
+            steps.append(steps[-1] * decrease_factor)
+        steps = jnp.stack(steps)
+        xs = jax.vmap(trial, in_axes=(None, None, 0))(y, grad, steps)
+        bad = jax.vmap(rejected, in_axes=(None, None, None, 0, 0))(y, fy, grad, xs, steps)
+        # The first trial accepted; the last one if none of the first `maxls` is.
+        first = jnp.argmin(bad.at[-1].set(False).astype(jnp.int32))
+        return xs[first], steps[first], first
+
+    line_search = line_search_parallel if parallel_line_search else line_search_while
+
+    def iteration(carry):
+        it, x, y, t, step, _ = carry
+        fy, grad = value_and_grad(y)
+        next_x, step, trials = line_search(y, fy, grad, step)
+        if trace is not None:
+            jax.debug.callback(functools.partial(trace, "trials"), trials)
+        step = jnp.where(step <= 1e-6, 1.0, step / decrease_factor)
+        next_t = 0.5 * (1 + jnp.sqrt(1 + 4 * t**2))
+        diff = next_x - x
+        next_y = next_x + (t - 1) / next_t * diff
+        error = jnp.sqrt(jnp.sum(jnp.square(diff))) / step
+        return it + 1, next_x, next_y, next_t, step, error
+
+    one = jnp.asarray(1.0, x0.dtype)
+    first = iteration((0, x0, x0, jnp.asarray(1.0), one, jnp.asarray(jnp.inf, x0.dtype)))
+    last = jax.lax.while_loop(lambda c: jnp.logical_and(c[5] > tol, c[0] < maxiter),
+                              iteration, first)
+    if trace is not None:
+        jax.debug.callback(functools.partial(trace, "iterations"), last[0])
+    return last[1]
+
+
+def constraint_force(sys: Any, state: Any, *, parallel_line_search: bool,
+                     trace: Callable[[str, Any], None] | None = None) -> jax.Array:
     """The generalized constraint force of `state`, as `brax.generalized.constraint.force`
-    computes it, with the solver's loops as while loops."""
+    computes it, solved by `projected_fista`."""
     if state.con_jac.shape[0] == 0:
         return jnp.zeros(sys.qd_size())
     # The constraint-space problem A x + b = 0, x >= 0, in the same operations as Brax's.
@@ -44,17 +134,21 @@ def constraint_force(sys: Any, state: Any) -> jax.Array:
         residual = a @ x + b
         return jnp.sum(0.5 * residual**2)
 
-    solver = jaxopt.ProjectedGradient(
-        objective, jaxopt.projection.projection_non_negative, maxiter=sys.solver_iterations,
-        implicit_diff=False, maxls=sys.solver_maxls, unroll=False, jit=True)
-    return state.con_jac.T @ solver.run(jnp.zeros_like(b)).params
+    force = projected_fista(objective, jnp.zeros_like(b), maxiter=sys.solver_iterations,
+                            maxls=sys.solver_maxls, parallel_line_search=parallel_line_search,
+                            trace=trace)
+    return state.con_jac.T @ force
 
 
-def while_loop_step(sys: Any, state: Any, act: jax.Array, debug: bool = False) -> Any:
-    """One physics step of `brax.generalized.pipeline.step`, with `constraint_force`."""
+def solver_step(sys: Any, state: Any, act: jax.Array, debug: bool = False, *,
+                parallel_line_search: bool = False,
+                trace: Callable[[str, Any], None] | None = None) -> Any:
+    """One physics step of `brax.generalized.pipeline.step`, with `constraint_force`
+    (`trace`: as `projected_fista`'s)."""
     tau = actuator.to_tau(sys, act, state.q, state.qd)
     state = state.replace(qf_smooth=dynamics.forward(sys, state, tau))
-    state = state.replace(qf_constraint=constraint_force(sys, state))
+    state = state.replace(qf_constraint=constraint_force(
+        sys, state, parallel_line_search=parallel_line_search, trace=trace))
     state = integrator.integrate(sys, state)
     x, xd = kinematics.forward(sys, state.q, state.qd)
     state = state.replace(x=x, xd=xd)
@@ -66,8 +160,12 @@ def while_loop_step(sys: Any, state: Any, act: jax.Array, debug: bool = False) -
     return state
 
 
-# What a Brax `PipelineEnv` calls its pipeline through: `init` and `step`.
-WHILE_LOOP_PIPELINE = types.SimpleNamespace(init=brax_generalized.init, step=while_loop_step)
+# What a Brax `PipelineEnv` calls its pipeline through, `init` and `step`, per solver loop.
+PIPELINES = {
+    loop: types.SimpleNamespace(init=brax_generalized.init, step=functools.partial(
+        solver_step, parallel_line_search=loop == "parallel"))
+    for loop in ("while", "parallel")
+}
 
 
 def check_solver_loop(solver_loop: str) -> None:
@@ -78,15 +176,15 @@ def check_solver_loop(solver_loop: str) -> None:
 
 
 def use_solver_loop(env: Any, solver_loop: str) -> Any:
-    """`env` (a raw Brax env) stepping with the named solver loop: "while" installs
-    `while_loop_step` where the env runs on the generalized backend, "scan" keeps Brax's own
-    step. Envs on other backends, and envs that are not Brax `PipelineEnv`s, are returned
-    unchanged.
+    """`env` (a raw Brax env) stepping with the named solver loop: "while" and "parallel"
+    install `solver_step` with that line search where the env runs on the generalized
+    backend, "scan" keeps Brax's own step. Envs on other backends, and envs that are not Brax
+    `PipelineEnv`s, are returned unchanged.
 
     Raises:
       ValueError: for a solver loop not in `SOLVER_LOOPS`.
     """
     check_solver_loop(solver_loop)
-    if solver_loop == "while" and getattr(env, "_pipeline", None) is brax_generalized:
-        env._pipeline = WHILE_LOOP_PIPELINE
+    if solver_loop in PIPELINES and getattr(env, "_pipeline", None) is brax_generalized:
+        env._pipeline = PIPELINES[solver_loop]
     return env

@@ -19,7 +19,7 @@ OBJECTIVES = ("pg", "cpi", "clip", "kl", "clip_kl")
 RESETS = ("random", "rollout", "cached")
 ACTIVATIONS = ("tanh", "relu", "elu", "silu", "swish")
 BACKENDS = ("generalized", "mjx", "positional", "spring")
-SOLVER_LOOPS = ("while", "scan")
+SOLVER_LOOPS = ("while", "scan", "parallel")
 POLICY_STDS = ("fixed", "state")
 KERNEL_INITS = ("orthogonal", "lecun_uniform")
 ENTROPY_ESTIMATES = ("gaussian", "sample")
@@ -66,8 +66,10 @@ class PPOConfig:
     solver_loop: str = _field("scan", "generalized backend only: how the contact solver's "
                               "iterations run. 'scan' is Brax's own (fixed-length loops whose "
                               "finished iterations a vmapped program computes anyway); 'while' "
-                              "stops once every env in the batch has finished: the same "
-                              "iterates, not differentiable through the physics")
+                              "stops once every env in the batch has finished; 'parallel' as "
+                              "'while' with each line search's trials computed at once. The "
+                              "same iterates; the last two are not differentiable through "
+                              "the physics")
     nan_termination: bool = _field(True, "end an episode whose physics turns non-finite as "
                                    "terminated (counted in the metrics) instead of poisoning "
                                    "the batch")
