@@ -19,9 +19,14 @@ last env of the batch has finished, and its line search in one of two forms:
   accepted one taken (more arithmetic, but a fixed handful of operations instead of a loop
   of up to `maxls` small steps: the form meant for GPUs, where such steps are latency-bound).
 
-Both pick the iterate Brax's solver picks (the tests compare trajectories against Brax's
-step). What is lost is reverse-mode differentiation through the physics, which PPO never
-takes. `use_solver_loop(env, loop)` installs the step on a built Brax env.
+"while" picks the iterates Brax's solver picks, with the same operations (on the CPU the
+rewards come out identical). "parallel" evaluates the trials' objective as one batched product,
+whose rounding differs from one product per trial: where a trial sits at the edge of the
+acceptance test the two can choose differently, and the trajectories then drift apart as
+chaotic physics does (the tests compare short trajectories of both against Brax's step, and
+the solutions of random problems against jaxopt's). What is lost is reverse-mode
+differentiation through the physics, which PPO never takes. `use_solver_loop(env, loop)`
+installs the step on a built Brax env.
 """
 
 from __future__ import annotations
@@ -49,7 +54,8 @@ def projected_fista(fun: Callable[[jax.Array], jax.Array], x0: jax.Array, *, max
     (FISTA acceleration, a backtracking line search that halves the step, the step grown
     again after each iteration and reset to 1 below 1e-6; stop once the iterates move less
     than `tol` per unit step), with the same operations in the same order, so the iterates
-    match. The iterations run as a `lax.while_loop`; `parallel_line_search` computes all the
+    match (with `parallel_line_search`, up to the rounding of the batched objective). The
+    iterations run as a `lax.while_loop`; `parallel_line_search` computes all the
     line search's trials at once instead of one after another.
 
     `trace`, a diagnostic, is called from the compiled program (`jax.debug.callback`; under

@@ -68,8 +68,8 @@ class PPOConfig:
                               "finished iterations a vmapped program computes anyway); 'while' "
                               "stops once every env in the batch has finished; 'parallel' as "
                               "'while' with each line search's trials computed at once. The "
-                              "same iterates; the last two are not differentiable through "
-                              "the physics")
+                              "same iterates (for 'parallel', up to rounding); the last two "
+                              "are not differentiable through the physics")
     nan_termination: bool = _field(True, "end an episode whose physics turns non-finite as "
                                    "terminated (counted in the metrics) instead of poisoning "
                                    "the batch")
