@@ -90,9 +90,9 @@ def check_env_name(name: str, backend: str | None = None) -> tuple[str, str | No
 
 def make_base_env(name: str, backend: str | None = None,
                   solver_loop: str = PPOConfig.solver_loop) -> Env:
-    """The raw env by name, without our wrappers. `solver_loop` ("scan" or "while") picks how
-    a Brax env on the generalized backend runs its contact solver (`brax_pipeline`); other
-    envs ignore it.
+    """The raw env by name, without our wrappers. `solver_loop` (one of `SOLVER_LOOPS`) picks
+    how a Brax env on the generalized backend runs its contact solver (`brax_pipeline`);
+    other envs ignore it.
 
     Raises:
       ValueError: naming the env and the choices when the name is unknown.
