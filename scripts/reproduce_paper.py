@@ -333,7 +333,7 @@ def lanes_metrics(outputs: list[Any]) -> list[dict[str, np.ndarray]]:
 
 def speed_knobs(args: argparse.Namespace) -> dict[str, Any]:
     """The config fields that change a program's speed and not its results (a "parallel"
-    solver loop: not beyond float rounding), from the flags."""
+    solver loop changes them only as float rounding does), from the flags."""
     return dict(sgd_unroll=args.sgd_unroll, solver_loop=args.solver_loop)
 
 
