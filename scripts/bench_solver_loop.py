@@ -8,7 +8,7 @@ at a time (each prints as it finishes), its programs compile side by side in thr
 its timed calls alternate between the loops, so that drifts in clock or load hit all alike;
 the rates are medians. It also reports the
 largest difference between each of our loops' rewards and Brax's over the scan (the iterates
-should agree)
+should agree: exactly for "while", up to float rounding for "parallel")
 and, for Table 1 (`--table1-steps` env steps a task), the seconds of env stepping each loop
 would take over all the tasks given. `--passes STEPS` also counts how many passes the while
 loops make per physics step (a vmapped while loop runs as many as the batch's slowest env

@@ -802,8 +802,8 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
                 notes.append(f"reset=\"{mode}\": ours/raw {r[f'ours_{mode}_over_raw']:.2f}"
                              + (f", ours/Brax {r[f'ours_{mode}_over_brax']:.2f}"
                                 if r.get(f"ours_{mode}_over_brax") is not None else ""))
-        if r.get("solver_loop") == "while" and r["backend"] == "generalized":
-            notes.append("ours and raw: the contact solver as while loops (solver_loop); "
+        if _solver_loop(r) not in (None, "scan"):
+            notes.append(f"ours and raw: our contact solver, solver_loop=\"{_solver_loop(r)}\"; "
                          "Brax's trainer: Brax's own step")
         if r.get("note"):
             notes.append(r["note"])

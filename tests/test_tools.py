@@ -283,7 +283,8 @@ def test_benchmark_a_row_with_the_while_solver_loop_is_a_row_of_its_own(tmp_path
     text = (tmp_path / "RESULTS.md").read_text()
     assert "| ant | generalized | while | 8 |" in text
     assert "| ant | generalized | scan | 8 |" in text
-    assert "- ant/generalized/8 (while loop): ours and raw: the contact solver" in text
+    note = '- ant/generalized/8 (while loop): ours and raw: our contact solver, solver_loop="while"'
+    assert note in text
     # --solver-loop reaches the generalized rows' configs and leaves the mjx rows alone.
     seen = []
     monkeypatch.setattr(benchmark, "run_parent", lambda args, rows: seen.extend(rows) or 0)
