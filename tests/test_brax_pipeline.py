@@ -83,6 +83,31 @@ def test_projected_fista_matches_jaxopt_projected_gradient(maxls):
                                       parallel_line_search=False)
 
 
+def test_projected_fista_traces_its_iterations_and_line_search_trials():
+    rng = np.random.default_rng(0)
+    m = rng.standard_normal((6, 6)).astype(np.float32)
+    a = jnp.asarray(m @ m.T) * 10.0  # a large curvature: the first step of 1 is too long
+    b = jnp.asarray(rng.standard_normal(6).astype(np.float32))
+
+    def objective(x):
+        return jnp.sum(0.5 * (a @ x + b) ** 2)
+
+    seen = {}
+    for parallel in (False, True):
+        events = seen[parallel] = []
+        jax.block_until_ready(jax.jit(functools.partial(
+            brax_pipeline.projected_fista, objective, maxiter=4, maxls=15,
+            parallel_line_search=parallel,
+            trace=lambda kind, value, events=events: events.append((kind, int(value)))))(
+                jnp.zeros(6)))
+        jax.effects_barrier()
+        trials = [k for kind, k in events if kind == "trials"]
+        assert [n for kind, n in events if kind == "iterations"] == [len(trials)]
+        assert 1 <= len(trials) <= 4
+        assert all(0 <= k <= 15 for k in trials) and max(trials) > 0
+    assert seen[False] == seen[True]  # both searches take the same trial here
+
+
 def test_solver_loop_leaves_other_backends_and_own_envs_alone():
     # An env on the mjx backend keeps its pipeline; so does anything that is not a Brax
     # PipelineEnv (no `_pipeline` at all).
