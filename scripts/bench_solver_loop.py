@@ -99,11 +99,6 @@ def count_passes(task: str, num_envs: int, steps: int) -> dict[str, dict]:
     and each line search's trials after the first (at most `solver_maxls`). Brax's scans
     always run their bound. The solver's `trace` hook reports to the host once per env and
     loop, so keep this to a CPU and a small batch."""
-    import functools
-    import types
-
-    from brax.generalized import pipeline as brax_generalized
-
     from ppo_jax import brax_pipeline
 
     seen: dict[str, list[np.ndarray]] = {"iterations": [], "trials": []}
@@ -112,8 +107,7 @@ def count_passes(task: str, num_envs: int, steps: int) -> dict[str, dict]:
         seen[kind].append(np.asarray(value))
 
     env = environments.make_base_env(task, "generalized", "scan")
-    env._pipeline = types.SimpleNamespace(init=brax_generalized.init, step=functools.partial(
-        brax_pipeline.solver_step, parallel_line_search=False, trace=trace))
+    env._pipeline = brax_pipeline.pipeline(parallel_line_search=False, trace=trace)
     step = jax.jit(lambda state, key: jax.vmap(env.step)(
         state, environments.random_actions(env, key, num_envs)))
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), num_envs))

@@ -789,6 +789,8 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
     ]
     for r in results:
         notes = []
+        loop = _solver_loop(r)
+        ours_loop = loop not in (None, "scan")  # our contact solver, not Brax's step
         if r.get("profile_s_per_iter"):
             p = r["profile_s_per_iter"]
             notes.append("profile per iteration: " + ", ".join(
@@ -802,8 +804,8 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
                 notes.append(f"reset=\"{mode}\": ours/raw {r[f'ours_{mode}_over_raw']:.2f}"
                              + (f", ours/Brax {r[f'ours_{mode}_over_brax']:.2f}"
                                 if r.get(f"ours_{mode}_over_brax") is not None else ""))
-        if _solver_loop(r) not in (None, "scan"):
-            notes.append(f"ours and raw: our contact solver, solver_loop=\"{_solver_loop(r)}\"; "
+        if ours_loop:
+            notes.append(f"ours and raw: our contact solver, solver_loop=\"{loop}\"; "
                          "Brax's trainer: Brax's own step")
         if r.get("note"):
             notes.append(r["note"])
@@ -828,9 +830,8 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
                          + "), so this row is kept; that run is its `partial_rerun` in "
                          "results.json")
         if notes:
-            loop = _solver_loop(r)
             name = f"{r['env']}/{r['backend']}/{r['num_envs']}" + (
-                f" ({loop} loop)" if loop not in (None, "scan") else "")
+                f" ({loop} loop)" if ours_loop else "")
             lines.append(f"- {name}: " + "; ".join(notes))
     # Sections written by hand below the table (from the first "## " heading on) are kept.
     path = out_dir / ("RESULTS_tiny.md" if tiny else "RESULTS.md")

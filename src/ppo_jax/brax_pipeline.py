@@ -166,12 +166,17 @@ def solver_step(sys: Any, state: Any, act: jax.Array, debug: bool = False, *,
     return state
 
 
-# What a Brax `PipelineEnv` calls its pipeline through, `init` and `step`, per solver loop.
-PIPELINES = {
-    loop: types.SimpleNamespace(init=brax_generalized.init, step=functools.partial(
-        solver_step, parallel_line_search=loop == "parallel"))
-    for loop in ("while", "parallel")
-}
+def pipeline(*, parallel_line_search: bool,
+             trace: Callable[[str, Any], None] | None = None) -> types.SimpleNamespace:
+    """What a Brax `PipelineEnv` calls its pipeline through, `init` and `step`, with
+    `solver_step` as the step (its arguments as `solver_step`'s)."""
+    return types.SimpleNamespace(init=brax_generalized.init, step=functools.partial(
+        solver_step, parallel_line_search=parallel_line_search, trace=trace))
+
+
+# The pipeline of each of our solver loops, installed by `use_solver_loop`.
+PIPELINES = {loop: pipeline(parallel_line_search=loop == "parallel")
+             for loop in ("while", "parallel")}
 
 
 def check_solver_loop(solver_loop: str) -> None:
