@@ -127,6 +127,17 @@ def count_passes(task: str, num_envs: int, steps: int) -> dict[str, dict]:
     return result
 
 
+def _report(rows: list[dict], table1_steps: float) -> dict:
+    """The file's contents for the rows so far: each loop's env seconds for Table 1's
+    `table1_steps` a task over those rows, and the faster loop."""
+    table1 = {loop: sum(table1_steps / row[loop]["sps"] for row in rows)
+              for loop in SOLVER_LOOPS}
+    return {"device": jax.devices()[0].device_kind, "platform": jax.default_backend(),
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "jax": jax.__version__, "rows": rows, "table1_env_seconds": table1,
+            "faster": min(table1, key=table1.get)}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--tasks", default=",".join(DEFAULT_TASKS),
@@ -160,23 +171,21 @@ def main(argv: list[str] | None = None) -> int:
         if name == base or name in environments.BRAX_REPLACED_BY_OURS:
             parser.error(f"--tasks: {task!r} is not one of Brax's own envs, which alone have "
                          "a generalized backend")
-    rows = [bench_task(task, args.num_envs, args.steps, args.calls) for task in tasks]
+    rows: list[dict] = []
+    for task in tasks:  # the file is rewritten after each task, so a cut-off run keeps its rows
+        rows.append(bench_task(task, args.num_envs, args.steps, args.calls))
+        report = _report(rows, args.table1_steps)
+        write_json(args.out, report)
     if args.passes > 0:
         for row in rows:
             row["while_passes"] = count_passes(row["task"], args.num_envs, args.passes)
             print(f"{row['task']}: passes per physics step, the batch's largest: " + "; ".join(
                 f"{bound}: mean {c['mean']:.1f}, max {c['max']}"
                 for bound, c in row["while_passes"].items()), flush=True)
-    table1 = {loop: sum(args.table1_steps / row[loop]["sps"] for row in rows)
-              for loop in SOLVER_LOOPS}
-    pick = min(table1, key=table1.get)
+        write_json(args.out, report)
     print("env stepping for Table 1 over these tasks: " + ", ".join(
-        f"{loop} {seconds:.0f} s" for loop, seconds in table1.items()) + f"; faster: {pick}")
-    report = {"device": jax.devices()[0].device_kind, "platform": jax.default_backend(),
-              "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-              "jax": jax.__version__, "rows": rows, "table1_env_seconds": table1,
-              "faster": pick}
-    write_json(args.out, report)
+        f"{loop} {seconds:.0f} s" for loop, seconds in report["table1_env_seconds"].items())
+        + f"; faster: {report['faster']}")
     print(f"wrote {args.out} ({report['platform']}: {report['device']})")
     return 0
 
