@@ -915,7 +915,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-brax", action="store_true", help="skip Brax's trainer")
     parser.add_argument("--solver-loop", choices=SOLVER_LOOPS, default=None,
                         help="generalized rows: our trainer's and the raw rate's contact-solver "
-                             "loop (default: the preset's); Brax's trainer keeps Brax's own "
+                             "loop (default: the preset's, PPOConfig's 'parallel' unless it "
+                             "names one); Brax's trainer keeps Brax's own "
                              "step. A row with another loop is a row of its own")
     parser.add_argument("--merge", action="store_true", default=True,
                         help="(the default) keep the rows of OUT's results.json that this run "

@@ -146,6 +146,13 @@ RAW_ENV_RATES = {
     "brax/swimmer": {"mjx": 4e5},  # not measured: a guess (ours, mjx only)
 }
 RATE_REFERENCE_ENVS = 2112
+# The generalized rates with our contact-solver loops (`--solver-loop`; the rates above are
+# Brax's own step, "scan"): H100, 2112 envs, 50 steps, medians of 3, 2026-12-14 16:37 UTC
+# (benchmarks/solver_loop_gpu.json). Tasks not measured fall back to the scan rate.
+SOLVER_LOOP_RATES = {
+    "parallel": {"brax/halfcheetah": 533e3, "brax/hopper": 1.37e6, "brax/walker2d": 702e3},
+    "while": {"brax/halfcheetah": 70e3, "brax/hopper": 392e3, "brax/walker2d": 247e3},
+}
 DEFAULT_BACKENDS = {task: max(rates, key=rates.get) for task, rates in RAW_ENV_RATES.items()}
 # Gym's v1 time limits: 1000 steps, except Reacher's 50 (Brax's reacher defaults to 1000).
 DEFAULT_EPISODE_LENGTHS = {"brax/reacher": 50}
@@ -500,9 +507,12 @@ def estimate_seconds(args: argparse.Namespace, job: Job) -> float | None:
     assumptions.
     """
     spec = make_spec(args, job.task)
-    rate = RAW_ENV_RATES.get(spec.task, {}).get(spec.backend or "generalized")
+    backend = spec.backend or "generalized"
+    rate = RAW_ENV_RATES.get(spec.task, {}).get(backend)
     if rate is None:
         return None
+    if backend == "generalized":
+        rate = SOLVER_LOOP_RATES.get(args.solver_loop, {}).get(spec.task, rate)
     if job.kind == "random":
         length = spec.episode_length or 1000
         return length * RATE_REFERENCE_ENVS / rate + compile_estimate(job)

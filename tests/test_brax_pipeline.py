@@ -123,7 +123,9 @@ def test_config_picks_the_solver_loop(loop):
     assert environments.make_env_from_config(config).unwrapped._pipeline is PIPELINES[loop]
     assert environments.make_base_env_from_config(config)._pipeline is PIPELINES[loop]
     default = ppo_jax.make_config(env="brax/hopper")
-    assert environments.make_base_env_from_config(default)._pipeline not in PIPELINES.values()
+    assert environments.make_base_env_from_config(default)._pipeline is PIPELINES["parallel"]
+    scan = ppo_jax.make_config(env="brax/hopper", solver_loop="scan")  # Brax's own step
+    assert environments.make_base_env_from_config(scan)._pipeline not in PIPELINES.values()
 
 
 def test_unknown_solver_loop_is_a_clear_error():

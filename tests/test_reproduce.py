@@ -354,7 +354,14 @@ def test_workers_get_the_longest_jobs_first():
     jobs = repro.planned_jobs(args, repro.Cache(pathlib.Path("unused"), [], False))
     queues = repro.assign_workers(args, jobs, 4)
     assert sorted(map(str, sum(queues, []))) == sorted(map(str, jobs))
-    assert str(queues[0][0]) == "table1:brax/halfcheetah:vanilla_pg+a2c"
+    longest = max((job for job in jobs if job.kind != "compare"),
+                  key=lambda job: repro.estimate_seconds(args, job))
+    assert str(queues[0][0]) == str(longest)
+    # With Brax's own step, halfcheetah's (124k steps/s at 2112 envs) is the slowest env.
+    scan = repro.parse_args(["--out", "unused", "--solver-loop", "scan"])
+    first = repro.assign_workers(scan, repro.planned_jobs(scan, repro.Cache(
+        pathlib.Path("unused"), [], False)), 4)[0][0]
+    assert str(first) == "table1:brax/halfcheetah:vanilla_pg+a2c"
     order = [job.kind for job in repro._longest_first(args, jobs)]
     assert order == sorted(order, key=lambda kind: kind == "compare")  # Table 1's jobs first
     loads = [sum(repro.estimate_seconds(args, job) for job in queue) for queue in queues]
@@ -729,4 +736,4 @@ def test_speed_knobs_reach_the_task_configs():
     config = repro.task_config(spec, **repro.speed_knobs(args))
     assert (config.solver_loop, config.sgd_unroll) == ("while", 4)
     default = repro.parse_args(["--out", "unused"])
-    assert repro.speed_knobs(default) == dict(sgd_unroll=1, solver_loop="scan")
+    assert repro.speed_knobs(default) == dict(sgd_unroll=1, solver_loop="parallel")

@@ -291,7 +291,7 @@ def test_benchmark_a_row_with_the_while_solver_loop_is_a_row_of_its_own(tmp_path
     monkeypatch.setattr(benchmark, "default_backend", lambda: "gpu")
     assert benchmark.main(["--rows", "ant/generalized,ant/mjx", "--solver-loop", "while"]) == 0
     assert {r.name: benchmark._ours_config(r).solver_loop for r in seen} == {
-        "ant/generalized/4096/while": "while", "ant/mjx/4096": "scan"}
+        "ant/generalized/4096/while": "while", "ant/mjx/4096": ppo_jax.PPOConfig.solver_loop}
 
 
 def test_benchmark_merge_keeps_the_old_row_where_the_new_one_measured_less():

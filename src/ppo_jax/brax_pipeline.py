@@ -14,10 +14,12 @@ need: 4 x 50 for HalfCheetah, 4 x 15 for Hopper, Walker2d and Ant.
 last env of the batch has finished, and its line search in one of two forms:
 
 - "while": the trials one after another in a `lax.while_loop`, stopping at the first one
-  accepted (fewest operations; on a CPU the faster);
-- "parallel": all `maxls + 1` trial points computed at once as one batch and the first
-  accepted one taken (more arithmetic, but a fixed handful of operations instead of a loop
-  of up to `maxls` small steps: the form meant for GPUs, where such steps are latency-bound).
+  accepted (fewest operations; on a CPU with a small batch the faster);
+- "parallel" (`PPOConfig`'s default): all `maxls + 1` trial points computed at once as one
+  batch and the first accepted one taken (more arithmetic, but a fixed handful of operations
+  instead of a loop of up to `maxls` small steps). On an H100 at 2,112 envs it stepped
+  halfcheetah, hopper and walker2d 4.3x, 2.8x and 1.8x as fast as Brax's scan, where
+  "while" was slower than the scan (benchmarks/RESULTS.md).
 
 "while" picks the iterates Brax's solver picks, with the same operations (on the CPU the
 rewards come out identical). "parallel" evaluates the trials' objective as one batched product,
