@@ -470,3 +470,23 @@ def test_bench_reset_refuses_bad_input_and_writes_nothing(tmp_path, capsys, argv
     assert exit_info.value.code == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "reset.json").exists()
+
+
+def test_bench_solver_loop_keeps_the_rows_of_a_cut_off_run(tmp_path, monkeypatch):
+    bench = _script("bench_solver_loop")
+    rates = {"brax/hopper": {"while": 2.0, "scan": 1.0, "parallel": 4.0}}
+
+    def fake_task(task, num_envs, steps, calls):
+        if task not in rates:
+            raise KeyboardInterrupt  # the run is cut off during the second task
+        return {"task": task, **{loop: {"sps": sps} for loop, sps in rates[task].items()}}
+
+    monkeypatch.setattr(bench, "bench_task", fake_task)
+    out = tmp_path / "loops.json"
+    with pytest.raises(KeyboardInterrupt):
+        bench.main(["--tasks", "brax/hopper,brax/walker2d", "--table1-steps", "8",
+                    "--out", str(out)])
+    report = json.loads(out.read_text())
+    assert [row["task"] for row in report["rows"]] == ["brax/hopper"]
+    assert report["table1_env_seconds"] == {"while": 4.0, "scan": 8.0, "parallel": 2.0}
+    assert report["faster"] == "parallel"
