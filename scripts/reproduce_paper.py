@@ -1637,7 +1637,11 @@ def print_estimate(args: argparse.Namespace, jobs: list[Job]) -> float:
         print(f"{f'longest of {len(queues)} workers (if each had its own GPU)':<75} "
               f"{longest:>8.0f}  "
               f"(~{longest / 60:.1f} min)")
-    print(f"(env rates of issue 4 at 2112 envs; compiles as measured alone on an H100, else "
+    loop_rates = "" if args.solver_loop not in SOLVER_LOOP_RATES else (
+        f", generalized halfcheetah, hopper and walker2d with solver_loop={args.solver_loop!r} "
+        "as measured on an H100")
+    print(f"(env rates of issue 4 at 2112 envs{loop_rates}; compiles as measured alone on an "
+          f"H100, else "
           f"{EST_COMPILE_S:.0f} s, of which the last {EST_COMPILE_TAIL_S:.0f} s wait for the "
           f"GPU behind a running job; SGD step {EST_SGD_STEP_S * 1e6:.0f} us, from the H100 "
           "profile)")
