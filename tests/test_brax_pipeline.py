@@ -135,3 +135,35 @@ def test_unknown_solver_loop_is_a_clear_error():
         brax_pipeline.use_solver_loop(object(), "fast")
     with pytest.raises(ValueError, match="solver_loop"):
         ppo_jax.make_config(solver_loop="fast")
+
+
+def _dot_precisions(jaxpr) -> list[tuple[int, object]]:
+    """(largest operand rank, precision) of every dot_general in `jaxpr` and its sub-jaxprs."""
+    found = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general":
+            found.append((max(v.aval.ndim for v in eqn.invars), eqn.params["precision"]))
+        for param in eqn.params.values():
+            for sub in param if isinstance(param, (tuple, list)) else (param,):
+                inner = getattr(sub, "jaxpr", None)
+                if inner is not None:
+                    found += _dot_precisions(getattr(inner, "jaxpr", inner))
+    return found
+
+
+@pytest.mark.parametrize("parallel", [False, True])
+def test_the_solver_objective_runs_at_full_float32_precision(parallel):
+    # On GPUs a default-precision float32 matrix product may run in TF32, and the parallel
+    # search's trials form one; the objective's products inside the solver's loops ask for
+    # HIGHEST (on the CPU it changes nothing, so only the program can show it).
+    env = environments.make_base_env("brax/hopper", "generalized", "scan")
+    state = env.reset(jax.random.key(0)).pipeline_state
+    jaxpr = jax.make_jaxpr(functools.partial(brax_pipeline.constraint_force,
+                                             parallel_line_search=parallel))(env.sys, state)
+    highest = jax.lax.Precision.HIGHEST
+    loops = [eqn for eqn in jaxpr.jaxpr.eqns if eqn.primitive.name == "while"]
+    assert loops
+    in_loops = [d for eqn in loops for d in _dot_precisions(eqn.params["body_jaxpr"].jaxpr)]
+    matrix_products = [precision for rank, precision in in_loops if rank == 2]
+    assert matrix_products
+    assert all(p is not None and all(q == highest for q in p) for p in matrix_products)

@@ -139,7 +139,12 @@ def constraint_force(sys: Any, state: Any, *, parallel_line_search: bool,
     b = state.con_jac @ state.mass_mx_inv @ state.qf_smooth - state.con_aref
 
     def objective(x):
-        residual = a @ x + b
+        # Full float32 products: on GPUs XLA's default precision lets a float32 matrix product
+        # run in TF32 (10-bit mantissa), and the parallel search's trials form one (a @ [x_0
+        # .. x_maxls]), where one trial at a time is a matrix-vector product. The line
+        # search's acceptance test compares differences of these values, so it needs them
+        # precise. (A no-op on the CPU, where the results stay those of Brax's step.)
+        residual = jnp.matmul(a, x, precision=jax.lax.Precision.HIGHEST) + b
         return jnp.sum(0.5 * residual**2)
 
     force = projected_fista(objective, jnp.zeros_like(b), maxiter=sys.solver_iterations,
