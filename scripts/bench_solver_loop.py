@@ -8,7 +8,9 @@ at a time (each prints as it finishes), its programs compile side by side in thr
 its timed calls alternate between the loops, so that drifts in clock or load hit all alike;
 the rates are medians. It also reports the
 largest difference between each of our loops' rewards and Brax's over the scan (the iterates
-should agree: exactly for "while", up to float rounding for "parallel")
+should agree: exactly for "while", up to float rounding for "parallel"), and each loop's mean
+reward and mean constraint-force norm over all envs and steps, which should agree however
+far chaotic physics has carried the trajectories apart
 and, for Table 1 (`--table1-steps` env steps a task), the seconds of env stepping each loop
 would take over all the tasks given. `--passes STEPS` also counts how many passes the while
 loops make per physics step (a vmapped while loop runs as many as the batch's slowest env
@@ -30,6 +32,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ppo_jax import environments
@@ -40,14 +43,16 @@ DEFAULT_TASKS = ("brax/halfcheetah", "brax/hopper", "brax/walker2d")  # Table 1'
 
 
 def build(task: str, solver_loop: str, num_envs: int, steps: int):
-    """(compiled `start -> rewards [steps, num_envs]`, start states, compile seconds)."""
+    """(compiled `start -> (rewards, constraint-force norms) [steps, num_envs]`, start states,
+    compile seconds)."""
     env = environments.make_base_env(task, "generalized", solver_loop)
 
     def run(state, key):
         def one(state, step_key):
             state = jax.vmap(env.step)(state, environments.random_actions(env, step_key,
                                                                             num_envs))
-            return state, state.reward
+            force = jnp.linalg.norm(state.pipeline_state.qf_constraint, axis=-1)
+            return state, (state.reward, force)
 
         return jax.lax.scan(one, state, jax.random.split(key, steps))[1]
 
@@ -64,10 +69,10 @@ def bench_task(task: str, num_envs: int, steps: int, calls: int) -> dict:
     with ThreadPoolExecutor(len(SOLVER_LOOPS)) as pool:
         built = dict(zip(SOLVER_LOOPS, pool.map(lambda loop: build(task, loop, num_envs, steps),
                                                 SOLVER_LOOPS), strict=True))
-    rewards = {}
+    rewards, forces = {}, {}
     for loop, (compiled, start, _) in built.items():  # the first call, untimed
         t = time.perf_counter()
-        rewards[loop] = np.asarray(compiled(start, jax.random.PRNGKey(1)))
+        rewards[loop], forces[loop] = map(np.asarray, compiled(start, jax.random.PRNGKey(1)))
         print(f"{task} {loop}: first call {time.perf_counter() - t:.1f} s", flush=True)
     times: dict[str, list[float]] = {loop: [] for loop in SOLVER_LOOPS}
     for _ in range(calls):
@@ -78,8 +83,12 @@ def bench_task(task: str, num_envs: int, steps: int, calls: int) -> dict:
     row = {"task": task, "backend": "generalized", "num_envs": num_envs, "steps": steps}
     for loop in SOLVER_LOOPS:
         median = statistics.median(times[loop])
+        # Statistics that chaotic drift leaves alone, unlike the trajectories: a solver that
+        # went wrong (say, one that accepted no trial) shows here.
         row[loop] = {"sps": num_envs * steps / median, "median_s": median,
-                     "times_s": times[loop], "compile_s": built[loop][2]}
+                     "times_s": times[loop], "compile_s": built[loop][2],
+                     "mean_reward": float(rewards[loop].mean()),
+                     "mean_constraint_force": float(forces[loop].mean())}
     ours = [loop for loop in SOLVER_LOOPS if loop != "scan"]
     for loop in ours:
         row[f"{loop}_over_scan"] = row[loop]["sps"] / row["scan"]["sps"]
@@ -88,7 +97,10 @@ def bench_task(task: str, num_envs: int, steps: int, calls: int) -> dict:
         f"{loop} {row[loop]['sps']:,.0f} steps/s (compile {row[loop]['compile_s']:.1f} s)"
         for loop in SOLVER_LOOPS) + "; " + ", ".join(
         f"{loop}/scan {row[f'{loop}_over_scan']:.2f} (max |reward diff| "
-        f"{row[f'{loop}_max_reward_diff']:.3g})" for loop in ours), flush=True)
+        f"{row[f'{loop}_max_reward_diff']:.3g})" for loop in ours)
+        + "; mean reward, mean |constraint force|: " + ", ".join(
+        f"{loop} {row[loop]['mean_reward']:.4g}, {row[loop]['mean_constraint_force']:.4g}"
+        for loop in SOLVER_LOOPS), flush=True)
     return row
 
 

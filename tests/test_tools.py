@@ -490,3 +490,17 @@ def test_bench_solver_loop_keeps_the_rows_of_a_cut_off_run(tmp_path, monkeypatch
     assert [row["task"] for row in report["rows"]] == ["brax/hopper"]
     assert report["table1_env_seconds"] == {"while": 4.0, "scan": 8.0, "parallel": 2.0}
     assert report["faster"] == "parallel"
+
+
+def test_check_solver_precision_rounds_to_tf32_and_refuses_bad_input(capsys):
+    check = _script("check_solver_precision")
+    one = np.float32(1.0)
+    values = np.array([1 + 2.0**-12, 1 + 2.0**-10, 1 + 3 * 2.0**-12, -(1 + 2.0**-12)], np.float32)
+    assert np.asarray(check.tf32(jnp.asarray(values))).tolist() == [
+        one, 1 + 2.0**-10, 1 + 2.0**-10, -one]
+    with pytest.raises(SystemExit) as exit_info:
+        check.main(["--tasks", "brax/nope"])
+    assert exit_info.value.code == 2
+    assert "--tasks:" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        check.main(["--num-envs", "0"])

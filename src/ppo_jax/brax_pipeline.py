@@ -127,16 +127,22 @@ def projected_fista(fun: Callable[[jax.Array], jax.Array], x0: jax.Array, *, max
     return last[1]
 
 
+def constraint_problem(state: Any) -> tuple[jax.Array, jax.Array]:
+    """The constraint-space problem of a generalized `state`, A x + b = 0 with x >= 0, as
+    `(A, b)`, in the same operations as Brax's."""
+    a = state.con_jac @ state.mass_mx_inv @ state.con_jac.T
+    a = a + jnp.diag(state.con_diag)
+    b = state.con_jac @ state.mass_mx_inv @ state.qf_smooth - state.con_aref
+    return a, b
+
+
 def constraint_force(sys: Any, state: Any, *, parallel_line_search: bool,
                      trace: Callable[[str, Any], None] | None = None) -> jax.Array:
     """The generalized constraint force of `state`, as `brax.generalized.constraint.force`
     computes it, solved by `projected_fista`."""
     if state.con_jac.shape[0] == 0:
         return jnp.zeros(sys.qd_size())
-    # The constraint-space problem A x + b = 0, x >= 0, in the same operations as Brax's.
-    a = state.con_jac @ state.mass_mx_inv @ state.con_jac.T
-    a = a + jnp.diag(state.con_diag)
-    b = state.con_jac @ state.mass_mx_inv @ state.qf_smooth - state.con_aref
+    a, b = constraint_problem(state)
 
     def objective(x):
         # Full float32 products: on GPUs XLA's default precision lets a float32 matrix product
