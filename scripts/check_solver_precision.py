@@ -9,8 +9,8 @@ machine, what that guards against. It collects states from a random-action rollo
 task with Brax's own step, then solves each state's constraint problem with
 `projected_fista` four ways: the parallel search with exact products, the sequential search
 with exact products, the parallel search at the platform's default precision (on a GPU,
-whether XLA there does pick TF32), and the parallel search with TF32 emulated. It prints how far the
-forces land from the exact parallel ones, and the mean force norm.
+whether XLA there does pick TF32), and the parallel search with TF32 emulated. It prints
+how far the forces land from the exact parallel ones, and the mean force norm.
 
     python scripts/check_solver_precision.py --tasks brax/halfcheetah,brax/hopper
 """
@@ -38,15 +38,12 @@ def solve(sys_: object, state: object, *, products: str, parallel: bool) -> jax.
     """`products`: "exact" (HIGHEST, as `constraint_force`), "tf32" (emulated) or "default"
     (XLA's default precision for the platform: TF32 where a GPU's library picks it)."""
     a, b = brax_pipeline.constraint_problem(state)
-
-    def objective(x):
-        if products == "default":
-            residual = a @ x + b
-        else:
-            round_ = tf32 if products == "tf32" else (lambda v: v)
-            residual = jnp.matmul(round_(a), round_(x),
-                                  precision=jax.lax.Precision.HIGHEST) + b
-        return jnp.sum(0.5 * residual**2)
+    objective = brax_pipeline.constraint_objective(a, b)  # "exact": the library's own
+    if products != "exact":
+        def objective(x):
+            residual = (a @ x if products == "default" else jnp.matmul(
+                tf32(a), tf32(x), precision=jax.lax.Precision.HIGHEST)) + b
+            return jnp.sum(0.5 * residual**2)
 
     return brax_pipeline.projected_fista(objective, jnp.zeros_like(b),
                                          maxiter=sys_.solver_iterations,

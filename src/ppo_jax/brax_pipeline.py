@@ -136,6 +136,21 @@ def constraint_problem(state: Any) -> tuple[jax.Array, jax.Array]:
     return a, b
 
 
+def constraint_objective(a: jax.Array, b: jax.Array) -> Callable[[jax.Array], jax.Array]:
+    """The solver's objective for `constraint_problem`'s `(A, b)`: 0.5 |A x + b|^2."""
+
+    def objective(x):
+        # Full float32 products: on GPUs XLA's default precision lets a float32 matrix
+        # product run in TF32 (10-bit mantissa), and the parallel search's trials form one
+        # (a @ [x_0 .. x_maxls]), where one trial at a time is a matrix-vector product. The
+        # line search's acceptance test compares differences of these values, so it needs
+        # them precise. (A no-op on the CPU, where the results stay those of Brax's step.)
+        residual = jnp.matmul(a, x, precision=jax.lax.Precision.HIGHEST) + b
+        return jnp.sum(0.5 * residual**2)
+
+    return objective
+
+
 def constraint_force(sys: Any, state: Any, *, parallel_line_search: bool,
                      trace: Callable[[str, Any], None] | None = None) -> jax.Array:
     """The generalized constraint force of `state`, as `brax.generalized.constraint.force`
@@ -143,19 +158,9 @@ def constraint_force(sys: Any, state: Any, *, parallel_line_search: bool,
     if state.con_jac.shape[0] == 0:
         return jnp.zeros(sys.qd_size())
     a, b = constraint_problem(state)
-
-    def objective(x):
-        # Full float32 products: on GPUs XLA's default precision lets a float32 matrix product
-        # run in TF32 (10-bit mantissa), and the parallel search's trials form one (a @ [x_0
-        # .. x_maxls]), where one trial at a time is a matrix-vector product. The line
-        # search's acceptance test compares differences of these values, so it needs them
-        # precise. (A no-op on the CPU, where the results stay those of Brax's step.)
-        residual = jnp.matmul(a, x, precision=jax.lax.Precision.HIGHEST) + b
-        return jnp.sum(0.5 * residual**2)
-
-    force = projected_fista(objective, jnp.zeros_like(b), maxiter=sys.solver_iterations,
-                            maxls=sys.solver_maxls, parallel_line_search=parallel_line_search,
-                            trace=trace)
+    force = projected_fista(constraint_objective(a, b), jnp.zeros_like(b),
+                            maxiter=sys.solver_iterations, maxls=sys.solver_maxls,
+                            parallel_line_search=parallel_line_search, trace=trace)
     return state.con_jac.T @ force
 
 
