@@ -48,13 +48,8 @@ def build(task: str, solver_loop: str, num_envs: int, steps: int):
     env = environments.make_base_env(task, "generalized", solver_loop)
 
     def run(state, key):
-        def one(state, step_key):
-            state = jax.vmap(env.step)(state, environments.random_actions(env, step_key,
-                                                                            num_envs))
-            force = jnp.linalg.norm(state.pipeline_state.qf_constraint, axis=-1)
-            return state, (state.reward, force)
-
-        return jax.lax.scan(one, state, jax.random.split(key, steps))[1]
+        return environments.random_rollout(env, state, key, steps, out=lambda s: (
+            s.reward, jnp.linalg.norm(s.pipeline_state.qf_constraint, axis=-1)))[1]
 
     start = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), num_envs))
     t = time.perf_counter()

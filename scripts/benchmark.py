@@ -241,12 +241,7 @@ def measure_raw(row: Row, rec: _Recorder, budget_end: float, solver_loop: str) -
     state = jax.jit(jax.vmap(env.reset))(keys)
 
     def run(state, key):
-        def body(state, step_key):
-            action = environments.random_actions(env, step_key, row.num_envs)
-            return jax.vmap(env.step)(state, action), None
-
-        state, _ = jax.lax.scan(body, state, jax.random.split(key, row.raw_steps))
-        return state
+        return environments.random_rollout(env, state, key, row.raw_steps)[0]
 
     t = time.perf_counter()
     compiled = jax.jit(run, donate_argnums=(0,)).lower(state, jax.random.PRNGKey(2)).compile()

@@ -57,13 +57,8 @@ def check(task: str, num_envs: int, steps: int) -> dict[str, float]:
     @jax.jit
     def states(key):
         start = jax.vmap(env.reset)(jax.random.split(key, num_envs))
-
-        def one(state, step_key):
-            state = jax.vmap(env.step)(state, environments.random_actions(env, step_key,
-                                                                            num_envs))
-            return state, state.pipeline_state
-
-        return jax.lax.scan(one, start, jax.random.split(jax.random.key(3), steps))[1]
+        return environments.random_rollout(env, start, jax.random.key(3), steps,
+                                           out=lambda s: s.pipeline_state)[1]
 
     flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), states(jax.random.key(0)))
     forces = {name: np.asarray(jax.jit(jax.vmap(lambda s, m=products, p=par: solve(

@@ -26,14 +26,9 @@ def _trajectory(name: str, solver_loop: str):
     @jax.jit
     def run(key):
         state = jax.vmap(env.reset)(jax.random.split(key, SLOTS))
-
-        def one(state, step_key):
-            action = environments.random_actions(env, step_key, SLOTS)
-            state = jax.vmap(env.step)(state, action)
-            ps = state.pipeline_state
-            return state, (ps.q, ps.qd, ps.qf_constraint, state.obs, state.reward)
-
-        return jax.lax.scan(one, state, jax.random.split(jax.random.key(1), STEPS))[1]
+        return environments.random_rollout(env, state, jax.random.key(1), STEPS, out=lambda s: (
+            s.pipeline_state.q, s.pipeline_state.qd, s.pipeline_state.qf_constraint, s.obs,
+            s.reward))[1]
 
     return env, jax.device_get(run(jax.random.key(0)))
 

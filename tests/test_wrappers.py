@@ -262,3 +262,18 @@ def test_random_actions_fill_the_env_action_range():
     assert actions.shape == (4000, env.action_size)
     assert actions.min() >= -2.0 and actions.max() <= 2.0
     assert actions.min() < -1.95 and actions.max() > 1.95  # covered, not only respected
+
+
+def test_random_rollout_steps_with_one_key_per_step():
+    env = environments.make_base_env("pendulum", None, "scan")
+    start = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 3))
+    key = jax.random.key(1)
+    last, (obs, reward) = environments.random_rollout(env, start, key, 4,
+                                                      out=lambda s: (s.obs, s.reward))
+    assert obs.shape == (4, 3, env.observation_size) and reward.shape == (4, 3)
+    np.testing.assert_array_equal(np.asarray(last.obs), np.asarray(obs[-1]))
+    state = start  # the same steps by hand
+    for step_key in jax.random.split(key, 4):
+        state = jax.vmap(env.step)(state, environments.random_actions(env, step_key, 3))
+    np.testing.assert_allclose(np.asarray(state.obs), np.asarray(last.obs), rtol=1e-6)
+    assert len({float(r) for r in np.asarray(reward[:, 0])}) == 4  # the actions vary per step

@@ -150,6 +150,21 @@ def random_actions(env: Env, key: jax.Array, batch: int) -> jax.Array:
     return jax.random.uniform(key, (batch, env.action_size), minval=low, maxval=high)
 
 
+def random_rollout(env: Env, state: State, key: jax.Array, steps: int,
+                   out: Any = lambda state: None) -> tuple[State, Any]:
+    """`steps` vmapped `env.step`s of the batched `state` with `random_actions`, one key of
+    `jax.random.split(key, steps)` per step: (the last state, `out(state)` of every step
+    stacked on a leading `[steps]` axis). The raw-rate benchmarks and the physics checks
+    all step this way."""
+    batch = state.reward.shape[0]
+
+    def one(state, step_key):
+        state = jax.vmap(env.step)(state, random_actions(env, step_key, batch))
+        return state, out(state)
+
+    return jax.lax.scan(one, state, jax.random.split(key, steps))
+
+
 def make_env(name: str, *, backend: str | None = None, episode_length: int | None = None,
              reset: str = "random", nan_termination: bool = True,
              solver_loop: str = PPOConfig.solver_loop) -> Env:
