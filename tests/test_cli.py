@@ -237,10 +237,10 @@ def test_unexpected_errors_are_one_line_unless_verbose(capsys, monkeypatch, tmp_
         cli.main(["--gamma", "2", "--verbose"])
 
 
-def _console(*args: str) -> subprocess.CompletedProcess:
+def _console(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     script = Path(sys.executable).with_name("ppo-jax-train")
     command = [str(script)] if script.exists() else [sys.executable, "-m", "ppo_jax.cli"]
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env = dict(os.environ, JAX_PLATFORMS="cpu", **(env or {}))
     return subprocess.run([*command, *args], capture_output=True, text=True, env=env,
                           timeout=120)
 
@@ -293,3 +293,30 @@ def test_the_run_clock_starts_with_the_process_not_at_import():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout
     assert 1.0 <= float(out.strip()) < 60.0, out
+
+
+def test_compile_cache_lets_a_second_run_skip_the_compile(capsys, tmp_path):
+    cache = tmp_path / "cache"
+    # Not a folder: one line, exit 2, no run written.
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    code, _, err = run_cli(capsys, *TINY, "--compile-cache", str(blocker / "sub"),
+                           "--out", str(tmp_path / "bad"))
+    assert code == 2 and "--compile-cache: cannot make the folder" in one_line_error(err)
+    assert not (tmp_path / "bad").exists()
+
+    # Two processes, the same config: the first fills the cache, the second finds every
+    # program there. With a minimum compile time of 0 a miss would always write an entry.
+    rows = []
+    for name in ("first", "second"):
+        done = _console(*TINY, "--compile-cache", str(cache), "--out", str(tmp_path / name),
+                        env={"JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"})
+        assert done.returncode == 0, done.stderr
+        rows.append([json.loads(line) for line in
+                     (tmp_path / name / "metrics.jsonl").read_text().splitlines()])
+        if name == "first":
+            entries = sorted(p.name for p in cache.iterdir())
+            assert entries, "the first run wrote nothing to the cache"
+    assert sorted(p.name for p in cache.iterdir()) == entries  # no miss in the second
+    for mine, theirs in zip(rows[1], rows[0], strict=True):  # and the same learning
+        assert mine["total_loss"] == theirs["total_loss"] and mine["step"] == theirs["step"]

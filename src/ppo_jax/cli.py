@@ -106,6 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--wandb-project", metavar="NAME",
                      help="also log to this Weights & Biases project (needs `pip install "
                      "wandb`; off by default)")
+    run.add_argument("--compile-cache", metavar="DIR",
+                     help="keep compiled programs in DIR, so that a later run of the same "
+                     "config on this machine starts without compiling (JAX's persistent "
+                     "compilation cache; off by default)")
     run.add_argument("--max-iterations", type=int,
                      help="stop with a checkpoint after this many iterations of this call")
 
@@ -133,7 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 _RUN_OPTIONS = ("out", "resume", "quiet", "debug_nans", "no_tensorboard", "max_iterations",
-                "wandb_project")
+                "wandb_project", "compile_cache")
 
 
 def _field_of(message: str) -> str | None:
@@ -172,6 +176,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     preset = args.pop("preset", None)
     out = options.get("resume") or options.get("out")
     try:
+        if "compile_cache" in options:
+            runner.enable_compile_cache(options["compile_cache"])
         config, out = _config_and_folder(args, options, preset)
         runner.train_and_log(
             config, out, resume="resume" in options, start_time=_START,

@@ -654,6 +654,29 @@ def init_while_compiling(config: PPOConfig, key: jax.Array, update_step: Any
     return init(config, key), compiling
 
 
+def enable_compile_cache(path: str | os.PathLike) -> str:
+    """Keep compiled programs in the folder `path` (made if missing) and read them back: a
+    later process that compiles the same program on the same machine, JAX version and
+    flags loads it instead (JAX's persistent compilation cache; programs that compiled in
+    under a second are not kept). Takes effect for the compiles after this call, even when
+    the process has compiled before. Returns the folder; RunError when it cannot be used.
+
+    The cache is trusted code: a folder others may write to lets them run code here."""
+    from jax.experimental.compilation_cache import compilation_cache
+
+    folder = os.path.abspath(os.path.expanduser(os.fspath(path)))
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError as error:
+        raise RunError(f"compile_cache: cannot make the folder {folder!r} "
+                       f"({error.strerror or error})") from None
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise RunError(f"compile_cache: the folder {folder!r} is not writable")
+    jax.config.update("jax_compilation_cache_dir", folder)
+    compilation_cache.reset_cache()  # JAX reads the setting once, at its first compile
+    return folder
+
+
 def _first_line(error: BaseException) -> str:
     lines = str(error).strip().splitlines()
     return lines[0] if lines else type(error).__name__
