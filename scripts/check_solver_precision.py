@@ -67,13 +67,17 @@ def check(task: str, num_envs: int, steps: int) -> dict[str, float]:
                                           ("sequential", "exact", False),
                                           ("default precision", "default", True),
                                           ("tf32", "tf32", True))}
-    scale = np.abs(forces["exact"]).max(axis=1) + 1e-9
-    result = {"states": int(scale.size)}
+    scale = np.abs(forces["exact"]).max(axis=1)
+    # Only states with a contact force have something to compare: elsewhere every variant
+    # answers 0, and a median over all states would hide a solver that never pushes back.
+    contact = scale > 1e-6
+    result = {"states": int(scale.size), "states in contact": int(contact.sum())}
     for name, force in forces.items():
         result[f"{name} mean force norm"] = float(np.linalg.norm(force, axis=1).mean())
-        if name != "exact":
-            rel = np.abs(force - forces["exact"]).max(axis=1) / scale
-            result[f"{name} vs exact, median relative difference"] = float(np.median(rel))
+        if name != "exact" and contact.any():
+            rel = np.abs(force - forces["exact"]).max(axis=1)[contact] / scale[contact]
+            result[f"{name} vs exact in contact, median relative difference"] = float(
+                np.median(rel))
     return result
 
 
