@@ -565,8 +565,35 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def _spawn(kind: str, row: Row, out_dir: Path, timeout_s: float, log, **extra: Any
-           ) -> dict[str, Any]:
+def _cache_entries(cache: Path | None) -> set[str]:
+    """The programs in JAX's persistent compilation cache folder (its `*-cache` files)."""
+    if cache is None or not cache.is_dir():
+        return set()
+    return {p.name for p in cache.iterdir() if p.name.endswith("-cache")}
+
+
+def cache_state(before: set[str], after: set[str]) -> str:
+    """What a worker found in the compile cache: "cold" when it added programs (it compiled
+    at least one), "warm" when it added none to a cache that held some (every program it
+    kept came from there), "none" when the cache stayed empty (nothing compiled for long
+    enough to be kept)."""
+    if after - before:
+        return "cold"
+    return "warm" if before else "none"
+
+
+def row_cache_state(row: dict[str, Any]) -> str | None:
+    """The row's start conditions: "warm" or "mixed" when a worker started from programs in
+    the compile cache; None for a cold start (no cache, or the workers filled it)."""
+    states = {row[f"{kind}_compile_cache"] for kind in ("ours", "brax")
+              if row.get(f"{kind}_compile_cache")}
+    if "warm" not in states:
+        return None
+    return "warm" if states == {"warm"} else "mixed"
+
+
+def _spawn(kind: str, row: Row, out_dir: Path, timeout_s: float, log,
+           cache: Path | None = None, **extra: Any) -> dict[str, Any]:
     result = out_dir / f".{kind}-{row.env}-{row.backend}-{row.num_envs}.json"
     result.unlink(missing_ok=True)
     launched = _now()
@@ -577,6 +604,9 @@ def _spawn(kind: str, row: Row, out_dir: Path, timeout_s: float, log, **extra: A
     for key, value in extra.items():
         cmd += [f"--{key.replace('_', '-')}", str(value)]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    if cache is not None:
+        env["JAX_COMPILATION_CACHE_DIR"] = str(cache)
+    before = _cache_entries(cache)
     status = "ok"
     try:
         proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -597,6 +627,8 @@ def _spawn(kind: str, row: Row, out_dir: Path, timeout_s: float, log, **extra: A
     if status != "ok":
         data.setdefault("errors", []).append(f"{kind} worker {status}")
     data[f"{kind}_wall_s"] = _now() - launched
+    if cache is not None:
+        data[f"{kind}_compile_cache"] = cache_state(before, _cache_entries(cache))
     return data
 
 
@@ -672,7 +704,7 @@ def run_parent(args: argparse.Namespace, rows: list[Row]) -> int:
         # Leave Brax's trainer the time it needs in this row: ours drops its optional
         # measurements first.
         ours_s = min(row.ours_budget_s, max(left - 5 - (0 if args.no_brax else 65), left / 2))
-        ours = _spawn("ours", row, out_dirs[0], ours_s, log)
+        ours = _spawn("ours", row, out_dirs[0], ours_s, log, cache=args.compile_cache)
         errors = data["errors"] + ours.pop("errors", [])
         data.update(ours)
         iterations = ours.get("ours_iterations", row.min_iterations)
@@ -681,7 +713,7 @@ def run_parent(args: argparse.Namespace, rows: list[Row]) -> int:
             pass
         elif left > 30:
             brax = _spawn("brax", row, out_dirs[0], min(row.brax_budget_s, left - 5), log,
-                          iterations=iterations)
+                          cache=args.compile_cache, iterations=iterations)
             errors += brax.pop("errors", [])
             data.update(brax)
         else:
@@ -695,6 +727,8 @@ def run_parent(args: argparse.Namespace, rows: list[Row]) -> int:
             data[f"ours_{mode}_over_brax"] = _ratio(data.get(f"ours_{mode}_sps"),
                                                     data.get("brax_sps"))
         data["brax_over_raw"] = _ratio(data.get("brax_sps"), data.get("raw_sps"))
+        if row_cache_state(data):
+            data["compile_cache"] = row_cache_state(data)
         data["ours_first_over_brax_first"] = _ratio(data.get("ours_first_iter_s"),
                                                     data.get("brax_first_iter_s"))
         if data.get("sgd_s_per_iter") and data.get("ours_iteration_s") and data.get("raw_sps"):
@@ -725,6 +759,7 @@ def _fmt(value: Any, spec: str = ",.0f") -> str:
 
 COLUMNS = [
     ("env", "env", None), ("backend", "backend", None), ("solver_loop", "solver loop", None),
+    ("compile_cache", "start", None),
     ("num_envs", "envs", "d"),
     ("raw_sps", "raw SPS", ",.0f"), ("ours_sps", "ours SPS", ",.0f"),
     ("ours_over_raw", "ours/raw", ".2f"), ("reset", "ours reset", None),
@@ -745,7 +780,8 @@ def summary_table(results: list[dict[str, Any]]) -> str:
     header = "| " + " | ".join(c[1] for c in COLUMNS) + " |"
     lines = [header, "|" + "---|" * len(COLUMNS)]
     for r in results:
-        shown = {**r, "solver_loop": _solver_loop(r) or "-"}
+        shown = {**r, "solver_loop": _solver_loop(r) or "-",
+                 "compile_cache": r.get("compile_cache") or "cold"}
         cells = [str(shown.get(k, "-")) if spec is None else _fmt(shown.get(k), spec)
                  for k, _, spec in COLUMNS]
         lines.append("| " + " | ".join(cells) + " |")
@@ -775,8 +811,10 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
         "every slot restarts from its first state, Brax's behaviour; `random`: a fresh start",
         "every episode, an env.reset computed every step). start->1st iter: from the worker",
         "process's launch",
-        "(imports and compile included) to the end of the first training iteration. Returns:",
-        "mean first-episode",
+        "(imports and compile included) to the end of the first training iteration. start:",
+        "`cold` (every program compiled), `warm` where the workers loaded their programs from",
+        "JAX's persistent compilation cache (`--compile-cache`, a second run). Returns: mean",
+        "first-episode",
         "return of 128 envs (stochastic policy, as Brax's default eval) after the same steps.",
         "",
         summary_table(results),
@@ -799,6 +837,12 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
                 notes.append(f"reset=\"{mode}\": ours/raw {r[f'ours_{mode}_over_raw']:.2f}"
                              + (f", ours/Brax {r[f'ours_{mode}_over_brax']:.2f}"
                                 if r.get(f"ours_{mode}_over_brax") is not None else ""))
+        states = {kind: r[f"{kind}_compile_cache"] for kind in ("ours", "brax")
+                  if r.get(f"{kind}_compile_cache")}
+        if states:
+            notes.append("JAX's compile cache at start: " + ", ".join(
+                f"{'Brax' if kind == 'brax' else kind} {state}"
+                for kind, state in states.items()))
         if ours_loop:
             notes.append(f"ours and raw: our contact solver, solver_loop=\"{loop}\"; "
                          "Brax's trainer: Brax's own step")
@@ -826,7 +870,8 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
                          "results.json")
         if notes:
             name = f"{r['env']}/{r['backend']}/{r['num_envs']}" + (
-                f" ({loop} loop)" if ours_loop else "")
+                f" ({loop} loop)" if ours_loop else "") + (
+                f" ({r['compile_cache']} compile cache)" if r.get("compile_cache") else "")
             lines.append(f"- {name}: " + "; ".join(notes))
     # Sections written by hand below the table (from the first "## " heading on) are kept.
     path = out_dir / ("RESULTS_tiny.md" if tiny else "RESULTS.md")
@@ -841,8 +886,10 @@ def _solver_loop(row: dict[str, Any]) -> str | None:
     return (row.get("solver_loop") or "scan") if row["backend"] == "generalized" else None
 
 
-def _row_key(row: dict[str, Any]) -> tuple[str, str, int, str | None]:
-    return row["env"], row["backend"], row["num_envs"], _solver_loop(row)
+def _row_key(row: dict[str, Any]) -> tuple[str, str, int, str | None, str | None]:
+    """A row's identity: a row started from a warm compile cache stands beside the cold one."""
+    return (row["env"], row["backend"], row["num_envs"], _solver_loop(row),
+            row.get("compile_cache"))
 
 
 _FIGURES = ("raw_sps", "ours_sps", "brax_sps")
@@ -922,6 +969,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--budget-s", type=float, default=None,
                         help="deadline for the whole run (default 540 s; --tiny 1500 s)")
     parser.add_argument("--out", default=str(ROOT / "benchmarks"))
+    parser.add_argument("--compile-cache", type=Path,
+                        default=(Path(os.environ["JAX_COMPILATION_CACHE_DIR"]) if
+                                 os.environ.get("JAX_COMPILATION_CACHE_DIR") else None),
+                        help="JAX's persistent compilation cache folder for every worker (ours "
+                             "and Brax's; default $JAX_COMPILATION_CACHE_DIR, else none). Each "
+                             "worker records whether it found its programs there; a row whose "
+                             "workers started warm is a row of its own. Run twice with the "
+                             "same folder for the warm start")
     # Worker mode (internal).
     parser.add_argument("--worker", choices=("ours", "brax"), help=argparse.SUPPRESS)
     parser.add_argument("--row", help=argparse.SUPPRESS)

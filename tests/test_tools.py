@@ -14,7 +14,9 @@ import math
 import os
 import re
 import struct
+import subprocess
 import sys
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -267,7 +269,8 @@ def test_benchmark_merge_keeps_unmeasured_rows_and_the_hand_written_sections(tmp
     benchmark.write_results(merged, tmp_path, tiny=False)
     text = (tmp_path / "RESULTS.md").read_text()
     assert "old table" not in text and text.endswith("## Notes by hand\nkept\n"), text
-    assert "| ant | mjx | - | 8 |" in text and "| ant | generalized | scan | 8 |" in text
+    assert "| ant | mjx | - | cold | 8 |" in text
+    assert "| ant | generalized | scan | cold | 8 |" in text
     assert json.loads((tmp_path / "results.json").read_text()) == merged
 
 
@@ -281,8 +284,8 @@ def test_benchmark_a_row_with_the_while_solver_loop_is_a_row_of_its_own(tmp_path
     assert benchmark.merge_rows([{**new, "solver_loop": "scan"}], [old])[0]["date"] == "new"
     benchmark.write_results(merged, tmp_path, tiny=False)
     text = (tmp_path / "RESULTS.md").read_text()
-    assert "| ant | generalized | while | 8 |" in text
-    assert "| ant | generalized | scan | 8 |" in text
+    assert "| ant | generalized | while | cold | 8 |" in text
+    assert "| ant | generalized | scan | cold | 8 |" in text
     note = '- ant/generalized/8 (while loop): ours and raw: our contact solver, solver_loop="while"'
     assert note in text
     # --solver-loop reaches the generalized rows' configs and leaves the mjx rows alone.
@@ -292,6 +295,52 @@ def test_benchmark_a_row_with_the_while_solver_loop_is_a_row_of_its_own(tmp_path
     assert benchmark.main(["--rows", "ant/generalized,ant/mjx", "--solver-loop", "while"]) == 0
     assert {r.name: benchmark._ours_config(r).solver_loop for r in seen} == {
         "ant/generalized/4096/while": "while", "ant/mjx/4096": ppo_jax.PPOConfig.solver_loop}
+
+
+def test_benchmark_records_what_each_worker_found_in_the_compile_cache(tmp_path, monkeypatch):
+    benchmark = _script("benchmark")
+    assert benchmark.cache_state(set(), {"a-cache"}) == "cold"
+    assert benchmark.cache_state({"a-cache"}, {"a-cache", "b-cache"}) == "cold"
+    assert benchmark.cache_state({"a-cache"}, {"a-cache"}) == "warm"
+    assert benchmark.cache_state(set(), set()) == "none"
+    # A stand-in worker that keeps one program per kind: the first run of each kind fills
+    # the cache, the second finds it there; the worker sees the folder in its environment.
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    seen = []
+
+    def fake_run(cmd, env, **kwargs):
+        seen.append(env.get("JAX_COMPILATION_CACHE_DIR"))
+        kind = cmd[cmd.index("--worker") + 1]
+        (cache / f"{kind}-cache").write_text("x")
+        Path(cmd[cmd.index("--result") + 1]).write_text(json.dumps({"errors": []}))
+        return subprocess.CompletedProcess(cmd, 0, stdout="")
+
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    monkeypatch.setattr(benchmark.subprocess, "run", fake_run)
+    row = benchmark.TINY_ROWS[0]
+    with open(tmp_path / "log", "w") as log:
+        states = [benchmark._spawn(kind, row, tmp_path, 10.0, log, cache=cache)
+                  [f"{kind}_compile_cache"] for kind in ("ours", "brax", "ours", "brax")]
+        plain = benchmark._spawn("ours", row, tmp_path, 10.0, log)
+    assert states == ["cold", "cold", "warm", "warm"]
+    assert seen == [str(cache)] * 4 + [None]
+    assert "ours_compile_cache" not in plain
+    # A warm row stands beside the cold one, and says so.
+    cold = {"env": "ant", "backend": "mjx", "num_envs": 8, "ours_sps": 1.0, "date": "cold",
+            "versions": {}, "device": "cpu",
+            "ours_compile_cache": "cold", "brax_compile_cache": "cold"}
+    warm = {**cold, "date": "warm", "ours_compile_cache": "warm", "brax_compile_cache": "warm"}
+    assert benchmark.row_cache_state(cold) is None
+    assert benchmark.row_cache_state(warm) == "warm"
+    assert benchmark.row_cache_state({**warm, "brax_compile_cache": "cold"}) == "mixed"
+    warm["compile_cache"] = "warm"
+    assert benchmark.merge_rows([warm], [cold]) == [warm, cold]
+    benchmark.write_results([warm, cold], tmp_path, tiny=False)
+    text = (tmp_path / "RESULTS.md").read_text()
+    assert "| ant | mjx | - | warm | 8 |" in text and "| ant | mjx | - | cold | 8 |" in text
+    assert ("- ant/mjx/8 (warm compile cache): JAX's compile cache at start: ours warm, "
+            "Brax warm") in text
 
 
 def test_benchmark_merge_keeps_the_old_row_where_the_new_one_measured_less():
