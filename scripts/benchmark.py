@@ -727,8 +727,8 @@ def run_parent(args: argparse.Namespace, rows: list[Row]) -> int:
             data[f"ours_{mode}_over_brax"] = _ratio(data.get(f"ours_{mode}_sps"),
                                                     data.get("brax_sps"))
         data["brax_over_raw"] = _ratio(data.get("brax_sps"), data.get("raw_sps"))
-        if row_cache_state(data):
-            data["compile_cache"] = row_cache_state(data)
+        if state := row_cache_state(data):
+            data["compile_cache"] = state
         data["ours_first_over_brax_first"] = _ratio(data.get("ours_first_iter_s"),
                                                     data.get("brax_first_iter_s"))
         if data.get("sgd_s_per_iter") and data.get("ours_iteration_s") and data.get("raw_sps"):

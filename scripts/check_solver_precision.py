@@ -38,13 +38,11 @@ def solve(sys_: object, state: object, *, products: str, parallel: bool) -> jax.
     """`products`: "exact" (HIGHEST, as `constraint_force`), "tf32" (emulated) or "default"
     (XLA's default precision for the platform: TF32 where a GPU's library picks it)."""
     a, b = brax_pipeline.constraint_problem(state)
-    objective = brax_pipeline.constraint_objective(a, b)  # "exact": the library's own
-    if products != "exact":
-        def objective(x):
-            residual = (a @ x if products == "default" else jnp.matmul(
-                tf32(a), tf32(x), precision=jax.lax.Precision.HIGHEST)) + b
-            return jnp.sum(0.5 * residual**2)
-
+    product = {"exact": None,  # the library's own
+               "default": jnp.matmul,
+               "tf32": lambda a, x: jnp.matmul(tf32(a), tf32(x),
+                                               precision=jax.lax.Precision.HIGHEST)}[products]
+    objective = brax_pipeline.constraint_objective(a, b, product=product)
     return brax_pipeline.projected_fista(objective, jnp.zeros_like(b),
                                          maxiter=sys_.solver_iterations,
                                          maxls=sys_.solver_maxls,

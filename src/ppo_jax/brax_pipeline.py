@@ -136,16 +136,25 @@ def constraint_problem(state: Any) -> tuple[jax.Array, jax.Array]:
     return a, b
 
 
-def constraint_objective(a: jax.Array, b: jax.Array) -> Callable[[jax.Array], jax.Array]:
-    """The solver's objective for `constraint_problem`'s `(A, b)`: 0.5 |A x + b|^2."""
+def _full_precision_matmul(a: jax.Array, x: jax.Array) -> jax.Array:
+    return jnp.matmul(a, x, precision=jax.lax.Precision.HIGHEST)
+
+
+def constraint_objective(a: jax.Array, b: jax.Array, *,
+                         product: Callable[[jax.Array, jax.Array], jax.Array] | None = None
+                         ) -> Callable[[jax.Array], jax.Array]:
+    """The solver's objective for `constraint_problem`'s `(A, b)`: 0.5 |A x + b|^2.
+
+    `product(a, x)` forms A x; the default runs at full float32 precision. On GPUs XLA's
+    default precision lets a float32 matrix product run in TF32 (10-bit mantissa), and the
+    parallel search's trials form one (a @ [x_0 .. x_maxls]), where one trial at a time is a
+    matrix-vector product. The line search's acceptance test compares differences of these
+    values, so it needs them precise. (A no-op on the CPU, where the results stay those of
+    Brax's step.) Other products are for diagnostics (scripts/check_solver_precision.py)."""
+    product = product or _full_precision_matmul
 
     def objective(x):
-        # Full float32 products: on GPUs XLA's default precision lets a float32 matrix
-        # product run in TF32 (10-bit mantissa), and the parallel search's trials form one
-        # (a @ [x_0 .. x_maxls]), where one trial at a time is a matrix-vector product. The
-        # line search's acceptance test compares differences of these values, so it needs
-        # them precise. (A no-op on the CPU, where the results stay those of Brax's step.)
-        residual = jnp.matmul(a, x, precision=jax.lax.Precision.HIGHEST) + b
+        residual = product(a, x) + b
         return jnp.sum(0.5 * residual**2)
 
     return objective
