@@ -596,6 +596,7 @@ def _spawn(kind: str, row: Row, out_dir: Path, timeout_s: float, log,
            cache: Path | None = None, **extra: Any) -> dict[str, Any]:
     result = out_dir / f".{kind}-{row.env}-{row.backend}-{row.num_envs}.json"
     result.unlink(missing_ok=True)
+    before = _cache_entries(cache)  # before the launch: not part of the worker's start
     launched = _now()
     budget_end = launched + timeout_s - 3.0
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", kind,
@@ -606,7 +607,6 @@ def _spawn(kind: str, row: Row, out_dir: Path, timeout_s: float, log,
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     if cache is not None:
         env["JAX_COMPILATION_CACHE_DIR"] = str(cache)
-    before = _cache_entries(cache)
     status = "ok"
     try:
         proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
