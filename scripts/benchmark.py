@@ -74,6 +74,7 @@ class Row:
     ours_budget_s: float = 200.0
     brax_budget_s: float = 150.0
     solver_loop: str | None = None  # ours and raw on generalized; None: the preset's
+    config_changes: dict[str, Any] | None = None  # --set FIELD=VALUE, over the preset
 
     @property
     def name(self) -> str:
@@ -155,6 +156,7 @@ def _ppo_settings(row: Row) -> dict[str, Any]:
         settings["num_epochs"] = row.num_epochs
     if row.solver_loop is not None:
         settings["solver_loop"] = row.solver_loop
+    settings.update(row.config_changes or {})
     return settings
 
 
@@ -656,6 +658,31 @@ def selected_rows(args: argparse.Namespace) -> list[Row]:
     return [r for r in rows if f"{r.env}/{r.backend}" in wanted]
 
 
+def parse_changes(items: list[str]) -> dict[str, Any]:
+    """`["FIELD=VALUE", ...]` -> `{FIELD: VALUE}`, each VALUE read as JSON where it parses
+    (numbers, true/false, null, lists), else kept as a string.
+
+    Raises:
+      ValueError: an item without `=`, or a FIELD that PPOConfig does not have.
+    """
+    from ppo_jax.config import PPOConfig
+
+    fields = {f.name for f in dataclasses.fields(PPOConfig)}
+    changes: dict[str, Any] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise ValueError(f"expected FIELD=VALUE, got {item!r}")
+        if name not in fields:
+            raise ValueError(f"PPOConfig has no field {name!r}")
+        try:
+            changes[name] = json.loads(text)
+        except json.JSONDecodeError:
+            changes[name] = text
+    return changes
+
+
 def default_backend() -> str:
     """JAX's default backend, asked in a child process: the parent must not initialise the
     GPU, or JAX would reserve most of its memory before the workers start."""
@@ -695,6 +722,8 @@ def run_parent(args: argparse.Namespace, rows: list[Row]) -> int:
             "brax_unroll_length": row.brax_unroll_length, "date": date, "versions": versions,
             "mode": "tiny" if args.tiny else "gpu", "errors": [],
         }
+        if row.config_changes:
+            data["config_changes"] = row.config_changes
         left = deadline - _now()
         if left < 30:
             data["errors"].append("skipped: out of time budget")
@@ -759,7 +788,7 @@ def _fmt(value: Any, spec: str = ",.0f") -> str:
 
 COLUMNS = [
     ("env", "env", None), ("backend", "backend", None), ("solver_loop", "solver loop", None),
-    ("compile_cache", "start", None),
+    ("compile_cache", "start", None), ("changes", "preset changes", None),
     ("num_envs", "envs", "d"),
     ("raw_sps", "raw SPS", ",.0f"), ("ours_sps", "ours SPS", ",.0f"),
     ("ours_over_raw", "ours/raw", ".2f"), ("reset", "ours reset", None),
@@ -781,7 +810,8 @@ def summary_table(results: list[dict[str, Any]]) -> str:
     lines = [header, "|" + "---|" * len(COLUMNS)]
     for r in results:
         shown = {**r, "solver_loop": _solver_loop(r) or "-",
-                 "compile_cache": r.get("compile_cache") or "cold"}
+                 "compile_cache": r.get("compile_cache") or "cold",
+                 "changes": _changes(r) or "-"}
         cells = [str(shown.get(k, "-")) if spec is None else _fmt(shown.get(k), spec)
                  for k, _, spec in COLUMNS]
         lines.append("| " + " | ".join(cells) + " |")
@@ -810,12 +840,12 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
         "with the other reset modes (`rollout`: fresh starts drawn once per rollout; `cached`:",
         "every slot restarts from its first state, Brax's behaviour; `random`: a fresh start",
         "every episode, an env.reset computed every step). start->1st iter: from the worker",
-        "process's launch",
-        "(imports and compile included) to the end of the first training iteration. start:",
-        "`cold` (every program compiled), `warm` where the workers loaded their programs from",
-        "JAX's persistent compilation cache (`--compile-cache`, a second run). Returns: mean",
-        "first-episode",
-        "return of 128 envs (stochastic policy, as Brax's default eval) after the same steps.",
+        "process's launch (imports and compile included) to the end of the first training",
+        "iteration. start: `cold` (every program compiled), `warm` where the workers loaded",
+        "their programs from JAX's persistent compilation cache (`--compile-cache`, a second",
+        "run). preset changes: the fields `--set` changed ('-': the preset as it is). Returns:",
+        "mean first-episode return of 128 envs (stochastic policy, as Brax's default eval)",
+        "after the same steps.",
         "",
         summary_table(results),
         "",
@@ -843,6 +873,8 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
             notes.append("JAX's compile cache at start: " + ", ".join(
                 f"{'Brax' if kind == 'brax' else kind} {state}"
                 for kind, state in states.items()))
+        if r.get("config_changes"):
+            notes.append(f"the preset with {_changes(r)} (--set)")
         if ours_loop:
             notes.append(f"ours and raw: our contact solver, solver_loop=\"{loop}\"; "
                          "Brax's trainer: Brax's own step")
@@ -871,7 +903,8 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
         if notes:
             name = f"{r['env']}/{r['backend']}/{r['num_envs']}" + (
                 f" ({loop} loop)" if ours_loop else "") + (
-                f" ({r['compile_cache']} compile cache)" if r.get("compile_cache") else "")
+                f" ({r['compile_cache']} compile cache)" if r.get("compile_cache") else "") + (
+                f" ({_changes(r)})" if r.get("config_changes") else "")
             lines.append(f"- {name}: " + "; ".join(notes))
     # Sections written by hand below the table (from the first "## " heading on) are kept.
     path = out_dir / ("RESULTS_tiny.md" if tiny else "RESULTS.md")
@@ -880,16 +913,23 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
     path.write_text("\n".join(lines) + "\n" + ("\n" + kept if kept else ""))
 
 
+def _changes(row: dict[str, Any]) -> str:
+    """A row's `--set` changes to the preset, as `a=1 b=x`; '' where none."""
+    return " ".join(f"{k}={json.dumps(v)}" for k, v in sorted(
+        (row.get("config_changes") or {}).items()))
+
+
 def _solver_loop(row: dict[str, Any]) -> str | None:
     """A generalized row's contact-solver loop (rows from before `solver_loop` existed ran
     Brax's own scan); None on the other backends, which have no such choice."""
     return (row.get("solver_loop") or "scan") if row["backend"] == "generalized" else None
 
 
-def _row_key(row: dict[str, Any]) -> tuple[str, str, int, str | None, str | None]:
-    """A row's identity: a row started from a warm compile cache stands beside the cold one."""
+def _row_key(row: dict[str, Any]) -> tuple[str, str, int, str | None, str | None, str]:
+    """A row's identity: a row started from a warm compile cache, or with `--set` changes to
+    the preset, stands beside the plain cold one."""
     return (row["env"], row["backend"], row["num_envs"], _solver_loop(row),
-            row.get("compile_cache"))
+            row.get("compile_cache"), json.dumps(row.get("config_changes"), sort_keys=True))
 
 
 _FIGURES = ("raw_sps", "ours_sps", "brax_sps")
@@ -960,6 +1000,13 @@ def main(argv: list[str] | None = None) -> int:
                              "loop (default: the preset's, PPOConfig's 'parallel' unless it "
                              "names one); Brax's trainer keeps Brax's own "
                              "step. A row with another loop is a row of its own")
+    parser.add_argument("--set", dest="changes", action="append", default=[],
+                        metavar="FIELD=VALUE",
+                        help="change a PPOConfig field of every row's preset (repeatable; "
+                             "VALUE as JSON, else a string), e.g. --set gae_unroll=5. Brax's "
+                             "trainer takes the fields it shares with ours (learning_rate, "
+                             "gamma, ...) from the same settings. A changed row is a row of "
+                             "its own")
     parser.add_argument("--merge", action="store_true", default=True,
                         help="(the default) keep the rows of OUT's results.json that this run "
                              "does not re-measure (same env, backend, num_envs, solver loop) "
@@ -996,6 +1043,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.solver_loop is not None:
         rows = [dataclasses.replace(r, solver_loop=args.solver_loop)
                 if r.backend == "generalized" else r for r in rows]
+    if args.changes:
+        try:
+            changes = parse_changes(args.changes)
+            for r in rows:
+                _ours_config(r, **changes)
+        except ValueError as error:
+            parser.error(f"--set: {error}")
+        rows = [dataclasses.replace(r, config_changes=changes) for r in rows]
     if not args.tiny and (backend := default_backend()) not in ("gpu", "cuda", "rocm"):
         parser.error(f"--gpu: the GPU table needs a GPU, and JAX's default backend here is "
                      f"{backend}; --tiny runs the same code at toy sizes on the CPU")

@@ -17,6 +17,8 @@
 #   cache      benchmark.py twice with one --compile-cache: a cold and a warm start (BENCH_ROWS)
 #   startpair  ppo-jax-train on ant/generalized, 2 iterations, cold and warm compile cache
 #   solver     bench_solver_loop.py (SOLVER_ARGS)
+#   gaeab      benchmark.py --no-brax on BENCH_ROWS (default ant/mjx), the preset as it is and
+#              with --set gae_unroll=GAE_UNROLL (default 5): out/gae_1, out/gae_<unroll>
 set -uo pipefail
 mode=${1:?usage: gpu_job.sh start|poll SECONDS}
 wait_s=${2:-540}
@@ -66,6 +68,11 @@ mujoco.__version__)" >> out/job.log 2>&1
                     > "out/train_$start.log" 2>&1
                 tail -n 1 "out/train_$start.log" >> out/warm.txt
             done ;;
+        gaeab) for u in 1 "${GAE_UNROLL:-5}"; do
+                $py scripts/benchmark.py --gpu --no-merge --no-brax --out "out/gae_$u" \
+                    --rows "${BENCH_ROWS:-ant/mjx}" --set "gae_unroll=$u" ${BENCH_ARGS:-} \
+                    > "out/gae_$u.log" 2>&1
+            done ;;
         solver) $py scripts/bench_solver_loop.py --out out/solver_loop.json ${SOLVER_ARGS:-} \
                 > out/solver.log 2>&1 ;;
         *) echo "unknown job $job" >> out/job.log ;;
@@ -84,7 +91,7 @@ start)
         --target /tmp/site .whl/*.whl > out/pip.log 2>&1 || { cat out/pip.log; exit 1; }
     echo "# $(date -u +%F) JOBS='${JOBS:-t1}' T1_TASKS='${T1_TASKS:-}' BENCH_ROWS='${BENCH_ROWS:-}'" \
         > out/job.log
-    export JOBS T1_TASKS T1_ARGS BENCH_ROWS BENCH_BUDGET BENCH_ARGS SOLVER_ARGS
+    export JOBS T1_TASKS T1_ARGS BENCH_ROWS BENCH_BUDGET BENCH_ARGS SOLVER_ARGS GAE_UNROLL
     setsid nohup bash "$WORK/scripts/gpu_job.sh" run 0 < /dev/null > out/driver.log 2>&1 &
     wait_job; pack ;;
 poll) wait_job; pack ;;

@@ -70,6 +70,19 @@ def test_gae_matches_python_loop(batch, gamma, lam):
     np.testing.assert_allclose(ret, expected_ret, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("unroll", [3, True])
+def test_unroll_changes_speed_only(batch, unroll):
+    looped = ppo_jax.gae(*batch, gamma=0.97, lam=0.9)
+    unrolled = ppo_jax.gae(*batch, gamma=0.97, lam=0.9, unroll=unroll)
+    for a, b in zip(looped, unrolled, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+    # ... and the knob reaches the scan.
+    programs = [str(jax.make_jaxpr(lambda *x, u=u: ppo_jax.gae(*x, gamma=0.97, lam=0.9,
+                                                                unroll=u))(*batch))
+                for u in (1, unroll)]
+    assert programs[0] != programs[1]
+
+
 def test_returns_are_advantages_plus_values(batch):
     adv, ret = ppo_jax.gae(*batch, gamma=0.97, lam=0.9)
     np.testing.assert_allclose(ret, np.asarray(adv) + batch[1], rtol=1e-6, atol=1e-6)

@@ -122,6 +122,22 @@ def test_recomputed_loss_equals_stored_loss_while_the_value_params_are_unchanged
     np.testing.assert_allclose(returns, fresh.returns, rtol=1e-5, atol=1e-6)
 
 
+def test_gae_unroll_changes_speed_only():
+    looped = _config(gae_segment_length=4, recompute_advantages=True)
+    unrolled = looped.replace(gae_unroll=4)
+    state = ppo_jax.init(looped, jax.random.key(0))
+    batch = _random_batch(1)
+    networks = make_networks(looped, batch.raw_actions.shape[-1])
+    samples = [train.minibatch_samples(state, batch, c, networks) for c in (looped, unrolled)]
+    np.testing.assert_allclose(samples[0].advantages, samples[1].advantages, rtol=1e-6,
+                               atol=1e-6)
+    minibatch = jax.tree.map(lambda x: x[1:3], samples[0])
+    _, metrics_l = _loss_and_grads(state.params, minibatch, state, networks, looped)
+    _, metrics_u = _loss_and_grads(state.params, minibatch, state, networks, unrolled)
+    for name in metrics_l:
+        np.testing.assert_allclose(metrics_l[name], metrics_u[name], rtol=1e-6, err_msg=name)
+
+
 # ---------------------------------------------------------------------------------------
 # Config checks and the command line.
 

@@ -7,6 +7,7 @@ inverted pendulum on MJX for a few steps against native MuJoCo.
 
 from __future__ import annotations
 
+import dataclasses
 import glob
 import importlib.util
 import json
@@ -269,8 +270,8 @@ def test_benchmark_merge_keeps_unmeasured_rows_and_the_hand_written_sections(tmp
     benchmark.write_results(merged, tmp_path, tiny=False)
     text = (tmp_path / "RESULTS.md").read_text()
     assert "old table" not in text and text.endswith("## Notes by hand\nkept\n"), text
-    assert "| ant | mjx | - | cold | 8 |" in text
-    assert "| ant | generalized | scan | cold | 8 |" in text
+    assert "| ant | mjx | - | cold | - | 8 |" in text
+    assert "| ant | generalized | scan | cold | - | 8 |" in text
     assert json.loads((tmp_path / "results.json").read_text()) == merged
 
 
@@ -284,8 +285,8 @@ def test_benchmark_a_row_with_the_while_solver_loop_is_a_row_of_its_own(tmp_path
     assert benchmark.merge_rows([{**new, "solver_loop": "scan"}], [old])[0]["date"] == "new"
     benchmark.write_results(merged, tmp_path, tiny=False)
     text = (tmp_path / "RESULTS.md").read_text()
-    assert "| ant | generalized | while | cold | 8 |" in text
-    assert "| ant | generalized | scan | cold | 8 |" in text
+    assert "| ant | generalized | while | cold | - | 8 |" in text
+    assert "| ant | generalized | scan | cold | - | 8 |" in text
     note = '- ant/generalized/8 (while loop): ours and raw: our contact solver, solver_loop="while"'
     assert note in text
     # --solver-loop reaches the generalized rows' configs and leaves the mjx rows alone.
@@ -295,6 +296,37 @@ def test_benchmark_a_row_with_the_while_solver_loop_is_a_row_of_its_own(tmp_path
     assert benchmark.main(["--rows", "ant/generalized,ant/mjx", "--solver-loop", "while"]) == 0
     assert {r.name: benchmark._ours_config(r).solver_loop for r in seen} == {
         "ant/generalized/4096/while": "while", "ant/mjx/4096": ppo_jax.PPOConfig.solver_loop}
+
+
+def test_benchmark_set_changes_the_preset_in_a_row_of_its_own(tmp_path, monkeypatch, capsys):
+    benchmark = _script("benchmark")
+    seen = []
+    monkeypatch.setattr(benchmark, "run_parent", lambda args, rows: seen.extend(rows) or 0)
+    monkeypatch.setattr(benchmark, "default_backend", lambda: "gpu")
+    assert benchmark.main(["--rows", "ant/mjx", "--set", "gae_unroll=5",
+                           "--set", "reset=rollout"]) == 0
+    config = benchmark._ours_config(seen[0])
+    assert (config.gae_unroll, config.reset) == (5, "rollout")
+    # The row travels to the worker as JSON and comes back whole.
+    row = benchmark.Row(**json.loads(json.dumps(dataclasses.asdict(seen[0]))))
+    assert benchmark._ours_config(row) == config
+    for bad, message in ((["--set", "gae_unrol=5"], "PPOConfig has no field 'gae_unrol'"),
+                         (["--set", "gae_unroll"], "expected FIELD=VALUE, got 'gae_unroll'"),
+                         (["--set", "gae_unroll=0"], "gae_unroll")):
+        with pytest.raises(SystemExit) as exit_info:
+            benchmark.main(["--rows", "ant/mjx", *bad])
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err
+        assert "--set: " in err and message in err, err
+    plain = {"env": "ant", "backend": "mjx", "num_envs": 8, "ours_sps": 1.0, "date": "old",
+             "device": "cpu", "versions": {}}
+    changed = {**plain, "ours_sps": 2.0, "date": "new", "config_changes": {"gae_unroll": 5}}
+    assert benchmark.merge_rows([changed], [plain]) == [changed, plain]
+    benchmark.write_results([changed, plain], tmp_path, tiny=False)
+    text = (tmp_path / "RESULTS.md").read_text()
+    assert "| ant | mjx | - | cold | gae_unroll=5 | 8 |" in text
+    assert "| ant | mjx | - | cold | - | 8 |" in text
+    assert "- ant/mjx/8 (gae_unroll=5): the preset with gae_unroll=5 (--set)" in text
 
 
 def test_benchmark_records_what_each_worker_found_in_the_compile_cache(tmp_path, monkeypatch):
@@ -338,7 +370,7 @@ def test_benchmark_records_what_each_worker_found_in_the_compile_cache(tmp_path,
     assert benchmark.merge_rows([warm], [cold]) == [warm, cold]
     benchmark.write_results([warm, cold], tmp_path, tiny=False)
     text = (tmp_path / "RESULTS.md").read_text()
-    assert "| ant | mjx | - | warm | 8 |" in text and "| ant | mjx | - | cold | 8 |" in text
+    assert "| ant | mjx | - | warm | - | 8 |" in text and "| ant | mjx | - | cold | - | 8 |" in text
     assert ("- ant/mjx/8 (warm compile cache): JAX's compile cache at start: ours warm, "
             "Brax warm") in text
 

@@ -345,6 +345,7 @@ def test_ppo_clip_learns_probe_target():
     (dict(kl_target=0.0), "kl_target"),
     (dict(reset="sometimes"), "reset"),
     (dict(sgd_unroll=0), "sgd_unroll"),
+    (dict(gae_unroll=0), "gae_unroll"),
 ])
 def test_invalid_config_names_the_field(changes, field):
     with pytest.raises(ValueError, match=field):

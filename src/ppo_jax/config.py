@@ -82,6 +82,10 @@ class PPOConfig:
     sgd_unroll: int = _field(1, "minibatch steps per pass of the compiled SGD loop "
                              "(lax.scan's unroll): a speed knob only, the same updates; "
                              "larger values compile longer")
+    gae_unroll: int = _field(1, "steps per pass of GAE's reverse scan (lax.scan's unroll): a "
+                             "speed knob only, the same advantages; on a GPU each pass of a "
+                             "loop costs launches, which matters where GAE is recomputed for "
+                             "every minibatch over short segments")
     total_steps: int = _field(1_000_000, "environment steps of the whole run")
     # Objective.
     objective: str = _field("clip", "surrogate: pg (vanilla policy gradient), cpi (unclipped "
@@ -243,7 +247,7 @@ def validate(config: PPOConfig) -> None:
            f"got {c.backend!r}; choose one of: {', '.join(BACKENDS)}")
     _check(isinstance(c.env, str) and bool(c.env), "env", "must be a non-empty name")
     for name in ("num_envs", "unroll_length", "num_minibatches", "num_epochs", "sgd_unroll",
-                 "total_steps", "log_every", "eval_episodes", "keep_checkpoints"):
+                 "gae_unroll", "total_steps", "log_every", "eval_episodes", "keep_checkpoints"):
         value = getattr(c, name)
         _check(isinstance(value, int) and not isinstance(value, bool) and value > 0, name,
                f"must be a positive integer, got {value!r}")

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 
 def gae(rewards: jax.Array, values: jax.Array, bootstrap_values: jax.Array,
         terminations: jax.Array, truncations: jax.Array, *, gamma: float | jax.Array,
-        lam: float | jax.Array) -> tuple[jax.Array, jax.Array]:
+        lam: float | jax.Array, unroll: int | bool = 1) -> tuple[jax.Array, jax.Array]:
     """GAE(gamma, lambda) advantages and value targets.
 
     Truncation is kept apart from termination: a truncated step still bootstraps from the
@@ -28,6 +28,8 @@ def gae(rewards: jax.Array, values: jax.Array, bootstrap_values: jax.Array,
       truncations: `[T, ...]` 1 where the episode was cut at t (time limit), else 0.
       gamma: discount.
       lam: GAE lambda.
+      unroll: steps per pass of the reverse scan (`lax.scan`'s unroll; `True`: the whole time
+        axis in one pass). A speed knob only: the same sums, in the same order.
 
     Returns:
       `(advantages, returns)`, both `[T, ...]`, with `returns = advantages + values`.
@@ -42,7 +44,7 @@ def gae(rewards: jax.Array, values: jax.Array, bootstrap_values: jax.Array,
     # The recursion is cut at every episode boundary, terminal or truncated.
     continues = (1.0 - jnp.maximum(terminations, truncations)) * gamma * lam
 
-    advantages = _reverse_discounted_sum(deltas, continues)
+    advantages = _reverse_discounted_sum(deltas, continues, unroll)
     return advantages, advantages + values
 
 
@@ -78,7 +80,8 @@ def rewards_to_go(rewards: jax.Array, dones: jax.Array, *, gamma: float | jax.Ar
     return _reverse_discounted_sum(rewards, continues)
 
 
-def _reverse_discounted_sum(x: jax.Array, continues: jax.Array) -> jax.Array:
+def _reverse_discounted_sum(x: jax.Array, continues: jax.Array, unroll: int | bool = 1
+                            ) -> jax.Array:
     """y_t = x_t + continues_t * y_{t+1} (y_T = 0), as a reverse scan over time."""
 
     def backward(next_y, inputs):
@@ -86,7 +89,8 @@ def _reverse_discounted_sum(x: jax.Array, continues: jax.Array) -> jax.Array:
         y_t = x_t + continue_t * next_y
         return y_t, y_t
 
-    _, y = jax.lax.scan(backward, jnp.zeros_like(x[0]), (x, continues), reverse=True)
+    _, y = jax.lax.scan(backward, jnp.zeros_like(x[0]), (x, continues), reverse=True,
+                        unroll=unroll)
     return y
 
 

@@ -120,13 +120,13 @@ class Minibatch(NamedTuple):
 
 
 def recompute_targets(values: jax.Array, bootstrap_values: jax.Array, segments: Segments,
-                      hyper: Any) -> tuple[jax.Array, jax.Array]:
+                      hyper: Any, unroll: int = 1) -> tuple[jax.Array, jax.Array]:
     """GAE advantages and value targets of segment-major `[B, k]` samples, from the values
     of their observations and of their next observations; constants of the gradient."""
     inputs = (segments.rewards, values, bootstrap_values, segments.terminations,
               segments.truncations)
     advantages, returns = gae(*(jnp.swapaxes(x, 0, 1) for x in inputs), gamma=hyper.gamma,
-                              lam=hyper.gae_lambda)
+                              lam=hyper.gae_lambda, unroll=unroll)
     return jax.lax.stop_gradient((jnp.swapaxes(advantages, 0, 1),
                                   jnp.swapaxes(returns, 0, 1)))
 
@@ -157,7 +157,7 @@ def ppo_loss(params: Any, minibatch: Minibatch, hyper: Any, beta: jax.Array, *,
     if config.recompute_advantages:
         bootstrap_values = networks.value.apply(params.value, minibatch.segments.next_obs)
         advantages, returns = recompute_targets(values, bootstrap_values, minibatch.segments,
-                                                hyper)
+                                                hyper, config.gae_unroll)
     if config.normalize_advantages:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
     pi_loss = policy_loss(log_prob, minibatch.log_probs, advantages,

@@ -221,7 +221,8 @@ def minibatch_samples(state: TrainState, batch: Transition, config: PPOConfig,
     old_log_stds = jnp.broadcast_to(old_log_stds, old_means.shape)
     advantages, returns = compute_gae(batch.rewards, values, bootstrap_values,
                                       batch.terminations, batch.truncations,
-                                      gamma=state.hyper.gamma, lam=state.hyper.gae_lambda)
+                                      gamma=state.hyper.gamma, lam=state.hyper.gae_lambda,
+                                      unroll=config.gae_unroll)
     gae_inputs = None
     if config.recompute_advantages:
         gae_inputs = losses.Segments(batch.rewards, next_obs, batch.terminations,
