@@ -17,8 +17,9 @@
 #   cache      benchmark.py twice with one --compile-cache: a cold and a warm start (BENCH_ROWS)
 #   startpair  ppo-jax-train on ant/generalized, 2 iterations, cold and warm compile cache
 #   solver     bench_solver_loop.py (SOLVER_ARGS)
-#   gaeab      benchmark.py --no-brax on BENCH_ROWS (default ant/mjx), the preset as it is and
-#              with --set gae_unroll=GAE_UNROLL (default 5): out/gae_1, out/gae_<unroll>
+#   ab         benchmark.py --no-brax on BENCH_ROWS (default ant/mjx) once per variant of
+#              AB_SETS: variants split by ';', each a comma-separated list of FIELD=VALUE for
+#              --set (default "gae_unroll=1;gae_unroll=5;gae_unroll=5,sgd_unroll=4"): out/ab_<i>
 set -uo pipefail
 mode=${1:?usage: gpu_job.sh start|poll SECONDS}
 wait_s=${2:-540}
@@ -68,10 +69,14 @@ mujoco.__version__)" >> out/job.log 2>&1
                     > "out/train_$start.log" 2>&1
                 tail -n 1 "out/train_$start.log" >> out/warm.txt
             done ;;
-        gaeab) for u in 1 "${GAE_UNROLL:-5}"; do
-                $py scripts/benchmark.py --gpu --no-merge --no-brax --out "out/gae_$u" \
-                    --rows "${BENCH_ROWS:-ant/mjx}" --set "gae_unroll=$u" ${BENCH_ARGS:-} \
-                    > "out/gae_$u.log" 2>&1
+        ab) i=0; IFS=';' read -ra variants <<< "${AB_SETS:-gae_unroll=1;gae_unroll=5;gae_unroll=5,sgd_unroll=4}"
+            for variant in "${variants[@]}"; do
+                sets=(); IFS=',' read -ra fields <<< "$variant"
+                for f in "${fields[@]}"; do sets+=(--set "$f"); done
+                $py scripts/benchmark.py --gpu --no-merge --no-brax --out "out/ab_$i" \
+                    --rows "${BENCH_ROWS:-ant/mjx}" "${sets[@]}" ${BENCH_ARGS:-} \
+                    > "out/ab_$i.log" 2>&1
+                echo "ab_$i: $variant" >> out/job.log; i=$((i + 1))
             done ;;
         solver) $py scripts/bench_solver_loop.py --out out/solver_loop.json ${SOLVER_ARGS:-} \
                 > out/solver.log 2>&1 ;;
@@ -91,7 +96,7 @@ start)
         --target /tmp/site .whl/*.whl > out/pip.log 2>&1 || { cat out/pip.log; exit 1; }
     echo "# $(date -u +%F) JOBS='${JOBS:-t1}' T1_TASKS='${T1_TASKS:-}' BENCH_ROWS='${BENCH_ROWS:-}'" \
         > out/job.log
-    export JOBS T1_TASKS T1_ARGS BENCH_ROWS BENCH_BUDGET BENCH_ARGS SOLVER_ARGS GAE_UNROLL
+    export JOBS T1_TASKS T1_ARGS BENCH_ROWS BENCH_BUDGET BENCH_ARGS SOLVER_ARGS AB_SETS
     setsid nohup bash "$WORK/scripts/gpu_job.sh" run 0 < /dev/null > out/driver.log 2>&1 &
     wait_job; pack ;;
 poll) wait_job; pack ;;
