@@ -697,8 +697,8 @@ def default_backend() -> str:
 
 def run_parent(args: argparse.Namespace, rows: list[Row]) -> int:
     if args.quick:
-        rows = [dataclasses.replace(r, evaluate=False, target_s=min(r.target_s, 2.0))
-                for r in rows]
+        rows = [dataclasses.replace(r, evaluate=False, reset_variants=False,
+                                    target_s=min(r.target_s, 2.0)) for r in rows]
     out_dirs = [Path(args.out)]
     if os.environ.get("OUT"):
         out_dirs.append(Path(os.environ["OUT"]))
@@ -993,7 +993,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mjx", action="store_true", help="--tiny: also the mjx backend")
     parser.add_argument("--rows", default="", help="only these env/backend pairs, "
                         "comma-separated, e.g. ant/mjx,ant/generalized")
-    parser.add_argument("--quick", action="store_true", help="no evals, short timings")
+    parser.add_argument("--quick", action="store_true", help="no evals, no reset variants, short "
+                        "timings")
     parser.add_argument("--no-brax", action="store_true", help="skip Brax's trainer")
     parser.add_argument("--solver-loop", choices=SOLVER_LOOPS, default=None,
                         help="generalized rows: our trainer's and the raw rate's contact-solver "
