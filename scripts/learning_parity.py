@@ -41,17 +41,6 @@ OUR_DIAGNOSTICS = ("entropy", "policy_std", "approx_kl", "clip_fraction", "expla
 BRAX_DIAGNOSTICS = ("policy_dist_mean_std", "kl_mean", "entropy_loss", "v_loss")
 
 
-def _parse_set(items: list[str]) -> dict[str, Any]:
-    changes = {}
-    for item in items:
-        name, _, text = item.partition("=")
-        try:
-            changes[name] = json.loads(text)
-        except json.JSONDecodeError:
-            changes[name] = text
-    return changes
-
-
 def _row(args: argparse.Namespace) -> benchmark.Row:
     return benchmark.Row(args.env, args.backend, args.preset, num_envs=args.num_envs,
                          unroll_length=args.brax_unroll * args.unrolls_per_env,
@@ -68,7 +57,7 @@ def _evaluator(env, act, args):
 
 
 def brax_style_gae(rewards, values, bootstrap_values, terminations, truncations, *, gamma,
-                   lam):
+                   lam, unroll=1):
     """Brax's advantage (brax/training/agents/ppo/losses.py, compute_gae) from our inputs.
 
     Brax's value target is the lambda-return vs (as ours), but its advantage is not the GAE
@@ -80,7 +69,7 @@ def brax_style_gae(rewards, values, bootstrap_values, terminations, truncations,
     from ppo_jax.gae import gae
 
     advantages, returns = gae(rewards, values, bootstrap_values, terminations, truncations,
-                              gamma=gamma, lam=lam)
+                              gamma=gamma, lam=lam, unroll=unroll)
     following = jnp.concatenate([advantages[1:], jnp.zeros_like(advantages[:1])], axis=0)
     done = jnp.maximum(terminations, truncations)
     brax_adv = (rewards + gamma * (1.0 - terminations) * bootstrap_values - values
@@ -107,7 +96,7 @@ def run_ours(args: argparse.Namespace, changes: dict[str, Any]) -> dict[str, Any
     settings.update(total_steps=args.updates * row.num_envs * row.unroll_length,
                     seed=args.seed, devices=1, **changes)
     config = ppo_jax.PPOConfig.from_dict(settings)
-    env = benchmark._raw_env(row)  # noqa: SLF001
+    env = benchmark._raw_env(row, config.solver_loop)  # noqa: SLF001
     networks = make_networks(config, env.action_size)
     low, high = environments.action_range(env)
 
@@ -157,7 +146,7 @@ def run_brax(args: argparse.Namespace) -> dict[str, Any]:
     steps_per_update = kwargs["batch_size"] * kwargs["unroll_length"] * kwargs["num_minibatches"]
     assert steps_per_update == row.num_envs * row.unroll_length
     num_evals = args.updates // args.eval_every + 1
-    env = benchmark._raw_env(row)  # noqa: SLF001
+    env = benchmark._raw_env(row, "scan")  # noqa: SLF001 - Brax's own step, as its trainer's
     evals, diagnostics = [], []
     t0 = time.perf_counter()
     evaluate = {}
@@ -209,10 +198,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="benchmarks/learning_parity_cpu.json")
     args = parser.parse_args(argv)
+    try:
+        changes = benchmark.parse_changes(args.set)
+    except ValueError as error:
+        parser.error(f"--set: {error}")
 
     import jax
 
-    changes = _parse_set(args.set)
     name = args.name or "_".join([args.run] + [f"{k}={v}" for k, v in changes.items()]
                                  + (["brax_advantages"] if args.brax_advantages else []))
     result = run_brax(args) if args.run == "brax" else run_ours(args, changes)
