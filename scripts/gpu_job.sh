@@ -63,10 +63,11 @@ mujoco.__version__)" >> out/job.log 2>&1
                     --compile-cache $cc --rows "${BENCH_ROWS:-ant/generalized}" \
                     ${BENCH_ARGS:-} > "out/bench_$start.log" 2>&1
             done ;;
-        startpair) for start in cold warm; do
-                /usr/bin/time -f "$start wall %e s" $py -m ppo_jax.cli --preset brax_ant \
-                    --compile-cache $cc/train --max-iterations 2 --out "out/train_$start" \
-                    > "out/train_$start.log" 2>&1
+        startpair) for start in cold warm; do  # bash's own timer: no /usr/bin/time needed
+                TIMEFORMAT="$start wall %R s"
+                { time $py -m ppo_jax.cli --preset brax_ant --compile-cache $cc/train \
+                    --max-iterations 2 --out "out/train_$start" > "out/train_$start.log" 2>&1
+                } 2>> out/warm.txt
                 tail -n 1 "out/train_$start.log" >> out/warm.txt
             done ;;
         ab) i=0; IFS=';' read -ra variants <<< "${AB_SETS:-gae_unroll=1;gae_unroll=5;gae_unroll=5,sgd_unroll=4}"
