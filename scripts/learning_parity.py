@@ -58,23 +58,30 @@ def _evaluator(env, act, args):
 
 def brax_style_gae(rewards, values, bootstrap_values, terminations, truncations, *, gamma,
                    lam, unroll=1):
-    """Brax's advantage (brax/training/agents/ppo/losses.py, compute_gae) from our inputs.
+    """Brax's policy advantage (brax/training/agents/ppo/losses.py, compute_gae) from our
+    inputs, beside our own value target.
 
-    Brax's value target is the lambda-return vs (as ours), but its advantage is not the GAE
-    itself: it is r_t + gamma (1 - term_t) vs_{t+1} - V(s_t) = delta_t + gamma A_{t+1}
-    (lambda = 1 on the first step), zeroed on truncated steps.
+    Brax zeroes the TD error of a truncated step and cuts its recursion at every episode end,
+    so its `vs_t - V(s_t)` is `acc_t = (1 - trunc_t) delta_t + gamma lam (1 - done_t) acc_{t+1}`.
+    Its advantage is not that GAE but `(r_t + gamma (1 - term_t) vs_{t+1} - V(s_t))
+    (1 - trunc_t)`, which is `(delta_t + gamma (1 - done_t) acc_{t+1}) (1 - trunc_t)` (lambda = 1
+    on the first step) wherever `bootstrap_values[t]` is V(s_{t+1}), as it is on every step that
+    did not end an episode. The value target stays ours (our GAE's returns, which bootstrap a
+    truncated step from its final observation).
     """
     import jax.numpy as jnp
 
-    from ppo_jax.gae import gae
+    from ppo_jax.gae import _reverse_discounted_sum, gae
 
-    advantages, returns = gae(rewards, values, bootstrap_values, terminations, truncations,
-                              gamma=gamma, lam=lam, unroll=unroll)
-    following = jnp.concatenate([advantages[1:], jnp.zeros_like(advantages[:1])], axis=0)
-    done = jnp.maximum(terminations, truncations)
-    brax_adv = (rewards + gamma * (1.0 - terminations) * bootstrap_values - values
-                + gamma * (1.0 - done) * following) * (1.0 - truncations)
-    return brax_adv, returns
+    _, returns = gae(rewards, values, bootstrap_values, terminations, truncations,
+                     gamma=gamma, lam=lam, unroll=unroll)
+    terminations = jnp.asarray(terminations, rewards.dtype)
+    truncations = jnp.asarray(truncations, rewards.dtype)
+    deltas = rewards + gamma * (1.0 - terminations) * bootstrap_values - values
+    continues = 1.0 - jnp.maximum(terminations, truncations)
+    acc = _reverse_discounted_sum(deltas * (1.0 - truncations), gamma * lam * continues, unroll)
+    following = jnp.concatenate([acc[1:], jnp.zeros_like(acc[:1])], axis=0)
+    return (deltas + gamma * continues * following) * (1.0 - truncations), returns
 
 
 def run_ours(args: argparse.Namespace, changes: dict[str, Any]) -> dict[str, Any]:

@@ -585,3 +585,54 @@ def test_check_solver_precision_rounds_to_tf32_and_refuses_bad_input(capsys):
     assert "--tasks:" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         check.main(["--num-envs", "0"])
+
+
+def test_learning_parity_brax_advantages_equal_brax_compute_gae_with_truncations():
+    from brax.training.agents.ppo import losses as brax_losses
+
+    parity = _script("learning_parity")
+    rng = np.random.default_rng(3)
+    steps, envs, gamma, lam = 12, 6, 0.97, 0.95
+    rewards = rng.normal(size=(steps, envs)).astype(np.float32)
+    values = rng.normal(size=(steps, envs)).astype(np.float32)
+    last_value = rng.normal(size=envs).astype(np.float32)
+    ends = rng.random((steps, envs))
+    terminations = (ends < 0.1).astype(np.float32)
+    truncations = ((ends >= 0.1) & (ends < 0.25)).astype(np.float32)
+    assert terminations.any() and truncations.any()
+    # Ours bootstraps from V(s_{t+1}) where the episode goes on; an ended step's final-obs
+    # value is arbitrary here, as Brax never reads it.
+    following = np.concatenate([values[1:], last_value[None]], axis=0)
+    ended = np.maximum(terminations, truncations) > 0
+    bootstrap = np.where(ended, rng.normal(size=(steps, envs)), following).astype(np.float32)
+
+    _, brax_advantages = brax_losses.compute_gae(
+        truncation=jnp.asarray(truncations), termination=jnp.asarray(terminations),
+        rewards=jnp.asarray(rewards), values=jnp.asarray(values),
+        bootstrap_value=jnp.asarray(last_value), lambda_=lam, discount=gamma)
+    ours_returns = ppo_jax.gae(rewards, values, bootstrap, terminations, truncations,
+                               gamma=gamma, lam=lam)[1]
+    for unroll in (1, 4):
+        advantages, returns = parity.brax_style_gae(
+            jnp.asarray(rewards), jnp.asarray(values), jnp.asarray(bootstrap), terminations,
+            truncations, gamma=gamma, lam=lam, unroll=unroll)
+        np.testing.assert_allclose(advantages, brax_advantages, atol=1e-5)
+        np.testing.assert_allclose(returns, ours_returns, atol=1e-6)  # the target stays ours
+
+
+def test_learning_parity_runs_ours_and_records_the_run(tmp_path, capsys):
+    parity = _script("learning_parity")
+    out = tmp_path / "parity.json"
+    assert parity.main(["--run", "ours", "--brax-advantages", "--set", "gae_unroll=2",
+                        "--env", "inverted_pendulum", "--preset", "brax_inverted_pendulum",
+                        "--num-envs", "4", "--brax-unroll", "4", "--unrolls-per-env", "2",
+                        "--num-minibatches", "2", "--epochs", "1", "--updates", "2",
+                        "--eval-every", "1", "--eval-envs", "2", "--out", str(out)]) == 0
+    run = json.loads(out.read_text())["runs"]["ours_gae_unroll=2_brax_advantages"]
+    assert run["config"]["gae_unroll"] == 2 and run["brax_advantages"]
+    assert [e["steps"] for e in run["evals"]] == [0, 32, 64]
+    assert all(math.isfinite(e["eval_return"]) for e in run["evals"])
+    with pytest.raises(SystemExit) as exit_info:
+        parity.main(["--run", "ours", "--set", "gae_unrol=3", "--out", str(out)])
+    assert exit_info.value.code == 2
+    assert "PPOConfig has no field 'gae_unrol'" in capsys.readouterr().err
