@@ -20,6 +20,9 @@
 #   ab         benchmark.py --no-brax on BENCH_ROWS (default ant/mjx) once per variant of
 #              AB_SETS: variants split by ';', each a comma-separated list of FIELD=VALUE for
 #              --set (default "gae_unroll=1;gae_unroll=5;gae_unroll=5,sgd_unroll=4"): out/ab_<i>
+#   xla        benchmark.py --no-brax on BENCH_ROWS (default ant/mjx) once per XLA_FLAGS value
+#              of AB_XLA, split by ';' ('-': none; default: none, no autotuning, command
+#              buffers for while loops and conditionals too): out/xla_<i>
 set -uo pipefail
 mode=${1:?usage: gpu_job.sh start|poll SECONDS}
 wait_s=${2:-540}
@@ -79,6 +82,14 @@ mujoco.__version__)" >> out/job.log 2>&1
                     > "out/ab_$i.log" 2>&1
                 echo "ab_$i: $variant" >> out/job.log; i=$((i + 1))
             done ;;
+        xla) i=0; IFS=';' read -ra variants <<< "${AB_XLA:--;--xla_gpu_autotune_level=0;--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL}"
+            for variant in "${variants[@]}"; do
+                [ "$variant" = "-" ] && variant=""
+                XLA_FLAGS="$variant" $py scripts/benchmark.py --gpu --no-merge --no-brax \
+                    --out "out/xla_$i" --rows "${BENCH_ROWS:-ant/mjx}" ${BENCH_ARGS:-} \
+                    > "out/xla_$i.log" 2>&1
+                echo "xla_$i: XLA_FLAGS='$variant'" >> out/job.log; i=$((i + 1))
+            done ;;
         solver) $py scripts/bench_solver_loop.py --out out/solver_loop.json ${SOLVER_ARGS:-} \
                 > out/solver.log 2>&1 ;;
         *) echo "unknown job $job" >> out/job.log ;;
@@ -97,7 +108,7 @@ start)
         --target /tmp/site .whl/*.whl > out/pip.log 2>&1 || { cat out/pip.log; exit 1; }
     echo "# $(date -u +%F) JOBS='${JOBS:-t1}' T1_TASKS='${T1_TASKS:-}' BENCH_ROWS='${BENCH_ROWS:-}'" \
         > out/job.log
-    export JOBS T1_TASKS T1_ARGS BENCH_ROWS BENCH_BUDGET BENCH_ARGS SOLVER_ARGS AB_SETS
+    export JOBS T1_TASKS T1_ARGS BENCH_ROWS BENCH_BUDGET BENCH_ARGS SOLVER_ARGS AB_SETS AB_XLA
     setsid nohup bash "$WORK/scripts/gpu_job.sh" run 0 < /dev/null > out/driver.log 2>&1 &
     wait_job; pack ;;
 poll) wait_job; pack ;;
