@@ -21,8 +21,8 @@
 #              AB_SETS: variants split by ';', each a comma-separated list of FIELD=VALUE for
 #              --set (default "gae_unroll=1;gae_unroll=5;gae_unroll=5,sgd_unroll=4"): out/ab_<i>
 #   xla        benchmark.py --no-brax on BENCH_ROWS (default ant/mjx) once per XLA_FLAGS value
-#              of AB_XLA, split by ';' ('-': none; default: none, no autotuning, command
-#              buffers for while loops and conditionals too): out/xla_<i>
+#              of AB_XLA, split by ';' ('-': none; default: none, no autotuning, no Triton
+#              GEMMs, command buffers for while loops and conditionals too): out/xla_<i>
 set -uo pipefail
 mode=${1:?usage: gpu_job.sh start|poll SECONDS}
 wait_s=${2:-540}
@@ -82,7 +82,7 @@ mujoco.__version__)" >> out/job.log 2>&1
                     > "out/ab_$i.log" 2>&1
                 echo "ab_$i: $variant" >> out/job.log; i=$((i + 1))
             done ;;
-        xla) i=0; IFS=';' read -ra variants <<< "${AB_XLA:--;--xla_gpu_autotune_level=0;--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL}"
+        xla) i=0; IFS=';' read -ra variants <<< "${AB_XLA:--;--xla_gpu_autotune_level=0;--xla_gpu_enable_triton_gemm=false;--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL}"
             for variant in "${variants[@]}"; do
                 [ "$variant" = "-" ] && variant=""
                 XLA_FLAGS="$variant" $py scripts/benchmark.py --gpu --no-merge --no-brax \
