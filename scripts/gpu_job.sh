@@ -17,6 +17,7 @@
 #   cache      benchmark.py twice with one --compile-cache: a cold and a warm start (BENCH_ROWS)
 #   startpair  ppo-jax-train on ant/generalized, 2 iterations, cold and warm compile cache
 #   solver     bench_solver_loop.py (SOLVER_ARGS)
+#   startup    bench_startup.py on brax_ant, generalized and mjx: where the start goes
 #   ab         benchmark.py --no-brax on BENCH_ROWS (default ant/mjx) once per variant of
 #              AB_SETS: variants split by ';', each a comma-separated list of FIELD=VALUE for
 #              --set (default "gae_unroll=1;gae_unroll=5;gae_unroll=5,sgd_unroll=4"): out/ab_<i>
@@ -89,6 +90,10 @@ mujoco.__version__)" >> out/job.log 2>&1
                     --out "out/xla_$i" --rows "${BENCH_ROWS:-ant/mjx}" ${BENCH_ARGS:-} \
                     > "out/xla_$i.log" 2>&1
                 echo "xla_$i: XLA_FLAGS='$variant'" >> out/job.log; i=$((i + 1))
+            done ;;
+        startup) for backend in generalized mjx; do
+                $py scripts/bench_startup.py --preset brax_ant --set backend=$backend \
+                    --out "out/startup_$backend.json" > "out/startup_$backend.log" 2>&1
             done ;;
         solver) $py scripts/bench_solver_loop.py --out out/solver_loop.json ${SOLVER_ARGS:-} \
                 > out/solver.log 2>&1 ;;

@@ -636,3 +636,28 @@ def test_learning_parity_runs_ours_and_records_the_run(tmp_path, capsys):
         parity.main(["--run", "ours", "--set", "gae_unrol=3", "--out", str(out)])
     assert exit_info.value.code == 2
     assert "PPOConfig has no field 'gae_unrol'" in capsys.readouterr().err
+
+
+def test_bench_startup_times_each_part_in_its_own_process(tmp_path, capsys):
+    startup = _script("bench_startup")
+    out = tmp_path / "startup.json"
+    tiny = ["--preset", "pendulum", "--set", "num_envs=2", "--set", "unroll_length=8",
+            "--set", "num_minibatches=2", "--set", "num_epochs=1"]
+    assert startup.main([*tiny, "--parts", "timeline,learn", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["changes"] == {"num_envs": 2, "unroll_length": 8, "num_minibatches": 2,
+                                 "num_epochs": 1}
+    timeline, learn = result["parts"]
+    assert (timeline["part"], learn["part"], timeline["platform"]) == ("timeline", "learn", "cpu")
+    stamps = timeline["seconds_from_start"]
+    assert list(stamps) == ["import_jax", "backend", "import_ppo_jax", "env", "make_update_step",
+                            "eval_shape_init", "lower", "init", "compile", "first_call"]
+    assert list(stamps.values()) == sorted(stamps.values()) and stamps["compile"] > 0
+    assert learn["lower_s"] > 0 and learn["compile_s"] > 0
+    # Bad input: one line naming what is wrong, exit 2, nothing written.
+    bad = tmp_path / "bad.json"
+    assert startup.main([*tiny, "--set", "num_env=2", "--out", str(bad)]) == 2
+    assert "PPOConfig has no field 'num_env'" in capsys.readouterr().err
+    assert startup.main([*tiny, "--parts", "timeline,fuse", "--out", str(bad)]) == 2
+    assert "--parts: unknown fuse" in capsys.readouterr().err
+    assert not bad.exists()
