@@ -6,7 +6,8 @@
 Four fresh processes, one after another, so that no part finds another's caches warm:
 
 - `timeline`: the steps of a run's start one at a time (the CLI overlaps init with the
-  compile; here each is timed alone), seconds from the process's start at the end of each:
+  compile; here each is timed alone), seconds at the end of each from the start of the
+  child's work (after the interpreter's own start, before `import jax`):
   `import jax`, the backend's start, `import ppo_jax`, the env, `make_update_step`, the
   state's shapes (`eval_shape` of init), lowering the update step, init, compiling it, and
   its first call.
