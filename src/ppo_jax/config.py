@@ -393,9 +393,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     # unroll in segments of Brax's unroll_length, recomputed per minibatch).
     # Ant: 4096 envs, batch 2048, 32 minibatches, unroll 5, 4 epochs: 2048*32/4096 = 16
     # unrolls of 5 -> 80 steps; 327,680 transitions, minibatches of 10,240.
+    # gae_unroll=5 (a speed knob: the same advantages) unrolls each 5-step segment's GAE
+    # scan whole: on an H100 (mjx, 2026-12-15) the SGD phase took 98.9 ms per iteration
+    # against 121.5 ms with 1, ours 861k steps/s against 812k, compile 18.7 s against 17.4
+    # (benchmarks/gae_unroll_ab_h100.json). Not measured for the other presets.
     "brax_ant": dict(
         **_BRAX_COMMON,
-        gae_segment_length=5,
+        gae_segment_length=5, gae_unroll=5,
         env="brax/ant", num_envs=4096, unroll_length=80, num_epochs=4, total_steps=50_000_000,
         gamma=0.97, entropy_coef=1e-2, reward_scaling=10.0,
     ),
