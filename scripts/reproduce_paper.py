@@ -1145,14 +1145,17 @@ def write_table1(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
     degenerate = degenerate_tasks(per_task, random_scores)
     verdict = table1_verdict(scores, len(tasks), degenerate, normalized)
     any_task = next(iter(tasks.values()))
+    summed = float(sum(info["wall_s"] for info in task_info.values()))
+    elapsed = elapsed_seconds(jobs)
     result = {
         "scores": scores,
         "paper_scores": {n: PAPER_TABLE1[n] for n in scores},
         "per_task": per_task,
         "normalized_per_task": normalized,
         "random_scores": random_scores,
-        "wall_s": float(sum(info["wall_s"] for info in task_info.values())),
-        "elapsed_s": elapsed_seconds(jobs),
+        "wall_s": summed if elapsed is None else elapsed,
+        "jobs_summed_s": summed,
+        "elapsed_s": elapsed,
         "device_idle": device_idle(jobs),
         "device": ", ".join(devices),
         "tasks": task_info,
@@ -1177,7 +1180,10 @@ def write_table1(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
                       "episodes",
             "normalized": "per task (score - random) / (best setting's mean - random); "
                           "averaged over every task and seed",
-            "wall_s": "sum over tasks of compile + run + random-policy seconds",
+            "wall_s": "the wall time: elapsed_s where the jobs' times were saved, else "
+                      "jobs_summed_s",
+            "jobs_summed_s": "sum over tasks of compile + run + random-policy seconds, "
+                             "jobs that ran side by side each counted whole",
             "device_idle": "seconds the device running the task programs sat idle in one "
                            "process: the first compile and the gaps between programs "
                            "(null with concurrent workers or without job times)",
@@ -1195,10 +1201,14 @@ def write_table1(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
     return result
 
 
-def _elapsed_text(elapsed: float | None) -> str:
-    if elapsed is None:
-        return "elapsed time not recorded"
-    return f"{elapsed:.0f} s ({elapsed / 60:.1f} min) elapsed with concurrent jobs counted once"
+def _wall_text(result: dict[str, Any], summed_what: str) -> str:
+    """The wall time and the jobs' summed seconds, in words (results written before
+    `jobs_summed_s` existed had the sum as wall_s)."""
+    summed = result.get("jobs_summed_s", result["wall_s"])
+    if result["elapsed_s"] is None:
+        return f"{summed:.0f} s of {summed_what} summed (elapsed time not recorded)"
+    return (f"{result['elapsed_s']:.0f} s ({result['elapsed_s'] / 60:.1f} min) with "
+            f"concurrent jobs counted once; {summed:.0f} s of {summed_what} summed")
 
 
 def _short(task: str) -> str:
@@ -1212,9 +1222,8 @@ def _table1_markdown(result: dict[str, Any]) -> str:
         lines += ["**Toy run** (CPU test size): the numbers say nothing about the paper.", ""]
     lines += [f"{len(tasks)} tasks x {len(result['seeds'])} seeds, "
               f"{result['steps']:,} env steps a run; device {result['device']}; "
-              f"wall time {result['wall_s']:.0f} s (compile + run + random policy, summed "
-              f"over tasks; {_elapsed_text(result['elapsed_s'])}; "
-              f"{_idle_text(result.get('device_idle'))}). " + CAVEAT, "",
+              f"wall time {_wall_text(result, 'compile, run and random policy')}; "
+              f"{_idle_text(result.get('device_idle'))}. " + CAVEAT, "",
               "## Average normalised score (random = 0, best setting = 1)", "",
               "| setting | ours | paper | our rank |", "|---|---|---|---|"]
     for name, score in result["scores"].items():
@@ -1331,6 +1340,7 @@ def write_compare(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
                          + ": there it learned, but did not keep what it learned.")
     spec = make_spec(args, next(iter(tasks)))
     configs = {a: task_config(spec, **ALGORITHMS[a]) for a in algorithms}
+    summed, elapsed = _program_seconds(tasks), elapsed_seconds(own_jobs)
     sgd_steps = {a: c.num_epochs * c.num_minibatches for a, c in configs.items()}
     any_config = next(iter(configs.values()))
     batches = -(-any_config.total_steps // any_config.batch_size)
@@ -1353,8 +1363,9 @@ def write_compare(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
         "verdict": {"text": lines},
         "ppo_source": {t: d["algorithms"].get("ppo_clip", {}).get("source", "own run")
                        for t, d in tasks.items()},
-        "wall_s": _program_seconds(tasks),
-        "elapsed_s": elapsed_seconds(own_jobs),
+        "wall_s": summed if elapsed is None else elapsed,
+        "jobs_summed_s": summed,
+        "elapsed_s": elapsed,
         "device_idle": device_idle(own_jobs),
         "device": ", ".join(devices),
         "missing": [t for t in args.report_tasks if t not in tasks],
@@ -1386,9 +1397,9 @@ def _compare_markdown(result: dict[str, Any]) -> str:
                      + f" | {result['random_scores'][task]:.1f} |")
     lines += ["", "## Agreement with the paper", ""]
     lines += [f"- {line}" for line in result["verdict"]["text"]]
-    lines += ["", f"Device {result['device']}; wall time {result['wall_s']:.0f} s of own "
-              f"programs summed, each once ({_elapsed_text(result['elapsed_s'])}; "
-              f"{_idle_text(result.get('device_idle'))}; PPO reused "
+    lines += ["", f"Device {result['device']}; wall time "
+              f"{_wall_text(result, 'own programs, each once')} "
+              f"({_idle_text(result.get('device_idle'))}; PPO reused "
               "from Table 1 where marked in compare.json; a program that also ran Table 1's "
               "lanes is counted whole here and in Table 1's wall time).", "",
               "![Figure 3](figure3.png)", ""]
@@ -1657,8 +1668,8 @@ def print_summary(table1: dict[str, Any] | None, compare: dict[str, Any] | None)
             print(f"  {task:<31} {info['backend'] or 'own':<12} wall {info['wall_s']:6.1f} s "
                   f"(compile {info['compile_s']:.1f}, run {info['run_s']:.1f}) "
                   f"{info['device']}")
-        print(f"  total wall {table1['wall_s']:.0f} s (sum over tasks; "
-              f"{_elapsed_text(table1['elapsed_s'])}) on {table1['device']}")
+        print(f"  total wall {_wall_text(table1, 'compile, run and random policy')} on "
+              f"{table1['device']}")
         print(f"  {_idle_text(table1.get('device_idle'))}")
         print("  " + "\n  ".join(table1["verdict"]["text"]))
     if compare is not None:

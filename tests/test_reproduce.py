@@ -446,6 +446,9 @@ def test_toy_table1_files(toy_out):
                    for seeds in settings.values())
     assert set(table["random_scores"]) == {"pendulum", "point_reach"}
     assert table["wall_s"] > 0 and table["device"].startswith("cpu")
+    # wall_s is the wall time (the jobs' union), never more than their seconds summed.
+    assert table["wall_s"] == table["elapsed_s"]
+    assert table["wall_s"] <= table["jobs_summed_s"] + 1e-6
     assert table["steps"] == 4096
     markdown = (toy_out / "table1.md").read_text()
     assert "| setting | ours | paper |" in markdown and "-0.39" in markdown
