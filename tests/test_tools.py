@@ -654,6 +654,7 @@ def test_bench_startup_times_each_part_in_its_own_process(tmp_path, capsys):
                             "eval_shape_init", "lower", "init", "compile", "first_call"]
     assert list(stamps.values()) == sorted(stamps.values()) and stamps["compile"] > 0
     assert learn["lower_s"] > 0 and learn["compile_s"] > 0
+    assert 1 <= result["host_cpus"] <= (os.cpu_count() or 1)
     # Bad input: one line naming what is wrong, exit 2, nothing written.
     bad = tmp_path / "bad.json"
     assert startup.main([*tiny, "--set", "num_env=2", "--out", str(bad)]) == 2
