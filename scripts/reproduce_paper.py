@@ -1398,7 +1398,7 @@ def _compare_markdown(result: dict[str, Any]) -> str:
     lines += ["", "## Agreement with the paper", ""]
     lines += [f"- {line}" for line in result["verdict"]["text"]]
     lines += ["", f"Device {result['device']}; wall time "
-              f"{_wall_text(result, 'own programs, each once')} "
+              f"{_wall_text(result, 'own programs (each counted once)')} "
               f"({_idle_text(result.get('device_idle'))}; PPO reused "
               "from Table 1 where marked in compare.json; a program that also ran Table 1's "
               "lanes is counted whole here and in Table 1's wall time).", "",
