@@ -631,6 +631,8 @@ class PreparedJob:
                   "started_at": self.compiling.began_at, "ended_at": time.time(),
                   "device": device_name(),
                   "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                  # not in the spec (they leave the results alone), but a reader may ask
+                  "speed_knobs": speed_knobs(self.args),
                   "process": self.args.process_id}
         if len(self.job.parts) > 1:
             shared["program"] = str(self.job)  # the parts' times are the whole program's
@@ -1012,7 +1014,8 @@ def _ppo_from_table1(args: argparse.Namespace, cache: Cache, task: str
         if not path.exists():
             continue
         data = json.loads(path.read_text())
-        spec_without = {k: v for k, v in data.get("spec", {}).items() if k != "settings"}
+        spec_without = {k: v for k, v in {**SPEC_DEFAULTS, **data.get("spec", {})}.items()
+                        if k != "settings"}  # with the defaults of keys added since, as load
         if spec_without != spec or "clip_0.2" not in data.get("scores", {}):
             continue
         return {
@@ -1140,6 +1143,7 @@ def write_table1(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
                      "runs": len(d["spec"]["settings"]) * len(d["spec"]["seeds"]),
                      # a program that also ran other jobs' lanes: its times are the whole's
                      "program": d.get("program"),
+                     "speed_knobs": d.get("speed_knobs"),  # None: saved before they were
                      "device": d["device"],
                      "random_device": d["random_job"].get("device")} for t, d in tasks.items()}
     degenerate = degenerate_tasks(per_task, random_scores)

@@ -344,6 +344,14 @@ def test_reset_mode_is_part_of_the_spec_and_old_results_mean_random(tmp_path):
     cache.save("table1__brax_hopper", {"spec": old, "scores": {}})
     assert cache.load("table1__brax_hopper", default) is not None
     assert cache.load("table1__brax_hopper", rollout) is None
+    # The comparison's PPO, taken from such a Table 1's clip_0.2 lanes, is found the same way.
+    lanes = {"spec": old, "scores": {"clip_0.2": [1.0, 2.0, 3.0]}, "curve_steps": [],
+             "curves": {"clip_0.2": []}, "diagnostics": {"clip_0.2": {}},
+             "env_steps_per_run": 1, "sps": 1.0, "device": "cpu"}
+    cache.save("table1__brax_hopper", lanes)
+    ppo = repro._ppo_from_table1(args, cache, "brax/hopper")  # noqa: SLF001
+    assert ppo is not None and ppo["scores"]["ppo_clip"] == [1.0, 2.0, 3.0]
+    assert repro._ppo_from_table1(rollout_args, cache, "brax/hopper") is None  # noqa: SLF001
     # The random policy's episodes never auto-reset: one cached result serves every mode.
     random_job = repro.Job("random", "brax/hopper")
     assert repro.job_spec(args, random_job) == repro.job_spec(rollout_args, random_job)
@@ -463,6 +471,7 @@ def test_toy_jobs_fuse_the_comparison_and_compile_in_order_ahead(toy_out):
     table1, a2c = raw["table1__pendulum"], raw["compare__pendulum__a2c"]
     assert table1["program"] == a2c["program"] == "table1:pendulum:vanilla_pg+a2c"
     assert table1["started_at"] == a2c["started_at"] and table1["run_s"] == a2c["run_s"]
+    assert table1["speed_knobs"] == {"sgd_unroll": 1, "solver_loop": "parallel"}
     # Jobs in plan order, compiled one at a time: each one's compile began once the one
     # before had compiled, and (with --compile-ahead 2, the default) before that one ran.
     order = ["table1__pendulum", "random__pendulum", "table1__point_reach",
