@@ -283,6 +283,11 @@ class RunSpec(NamedTuple):
 SPEC_DEFAULTS = {"reset": "random"}
 
 
+def saved_spec(data: dict[str, Any]) -> dict[str, Any]:
+    """A cached job's spec, with `SPEC_DEFAULTS` for the keys it was saved without."""
+    return {**SPEC_DEFAULTS, **(data.get("spec") or {})}
+
+
 def task_config(spec: RunSpec, **changes: Any) -> ppo_jax.PPOConfig:
     """The paper's settings ("paper_brax" preset) for one task, with `changes` on top."""
     values = dict(env=spec.task, backend=spec.backend, episode_length=spec.episode_length,
@@ -388,7 +393,7 @@ class Cache:
             path = directory / f"{_slug(name)}.json"
             if path.exists():
                 data = json.loads(path.read_text())
-                if {**SPEC_DEFAULTS, **(data.get("spec") or {})} == spec:
+                if saved_spec(data) == spec:
                     data["spec"] = spec  # with the defaults of keys added since it was saved
                     if directory != self.dir:
                         self.save(name, data)
@@ -1014,8 +1019,7 @@ def _ppo_from_table1(args: argparse.Namespace, cache: Cache, task: str
         if not path.exists():
             continue
         data = json.loads(path.read_text())
-        spec_without = {k: v for k, v in {**SPEC_DEFAULTS, **data.get("spec", {})}.items()
-                        if k != "settings"}  # with the defaults of keys added since, as load
+        spec_without = {k: v for k, v in saved_spec(data).items() if k != "settings"}
         if spec_without != spec or "clip_0.2" not in data.get("scores", {}):
             continue
         return {
@@ -1149,17 +1153,14 @@ def write_table1(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
     degenerate = degenerate_tasks(per_task, random_scores)
     verdict = table1_verdict(scores, len(tasks), degenerate, normalized)
     any_task = next(iter(tasks.values()))
-    summed = float(sum(info["wall_s"] for info in task_info.values()))
-    elapsed = elapsed_seconds(jobs)
     result = {
         "scores": scores,
         "paper_scores": {n: PAPER_TABLE1[n] for n in scores},
         "per_task": per_task,
         "normalized_per_task": normalized,
         "random_scores": random_scores,
-        "wall_s": summed if elapsed is None else elapsed,
-        "jobs_summed_s": summed,
-        "elapsed_s": elapsed,
+        **_wall_fields(float(sum(info["wall_s"] for info in task_info.values())),
+                       elapsed_seconds(jobs)),
         "device_idle": device_idle(jobs),
         "device": ", ".join(devices),
         "tasks": task_info,
@@ -1203,6 +1204,13 @@ def write_table1(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
     (out / "table1_curves.json").write_text(json.dumps(curves, allow_nan=True))
     (out / "table1.md").write_text(_table1_markdown(result))
     return result
+
+
+def _wall_fields(summed: float, elapsed: float | None) -> dict[str, float | None]:
+    """A report's times: `wall_s` is the elapsed time where the jobs' times were saved,
+    else the jobs' seconds summed (`jobs_summed_s`)."""
+    return {"wall_s": summed if elapsed is None else elapsed, "jobs_summed_s": summed,
+            "elapsed_s": elapsed}
 
 
 def _wall_text(result: dict[str, Any], summed_what: str) -> str:
@@ -1344,7 +1352,6 @@ def write_compare(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
                          + ": there it learned, but did not keep what it learned.")
     spec = make_spec(args, next(iter(tasks)))
     configs = {a: task_config(spec, **ALGORITHMS[a]) for a in algorithms}
-    summed, elapsed = _program_seconds(tasks), elapsed_seconds(own_jobs)
     sgd_steps = {a: c.num_epochs * c.num_minibatches for a, c in configs.items()}
     any_config = next(iter(configs.values()))
     batches = -(-any_config.total_steps // any_config.batch_size)
@@ -1367,9 +1374,7 @@ def write_compare(args: argparse.Namespace, tasks: dict[str, dict[str, Any]],
         "verdict": {"text": lines},
         "ppo_source": {t: d["algorithms"].get("ppo_clip", {}).get("source", "own run")
                        for t, d in tasks.items()},
-        "wall_s": summed if elapsed is None else elapsed,
-        "jobs_summed_s": summed,
-        "elapsed_s": elapsed,
+        **_wall_fields(_program_seconds(tasks), elapsed_seconds(own_jobs)),
         "device_idle": device_idle(own_jobs),
         "device": ", ".join(devices),
         "missing": [t for t in args.report_tasks if t not in tasks],
