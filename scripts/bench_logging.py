@@ -35,7 +35,11 @@ from typing import Any
 
 import jax
 
-import ppo_jax
+sys.path.insert(0, __file__.rsplit("/", 1)[0])  # scripts/, for benchmark.py's helpers
+
+import benchmark  # noqa: E402
+
+import ppo_jax  # noqa: E402
 from ppo_jax import runner
 from ppo_jax.logging import write_json
 
@@ -137,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         "preset": args.preset, "env": base.env, "total_steps": args.total_steps,
         "repeats": args.repeats, "compare_rev": args.compare_rev,
         "device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
-        "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+        "machine": f"{platform.machine()}, {benchmark.usable_cpus()} cores",
         "date": time.strftime("%Y-%m-%d"), "jax": jax.__version__, "configs": results,
     }
     write_json(args.out, report)

@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import os
 import subprocess
 import sys
 import time
@@ -107,13 +106,6 @@ def run_part(part: str, args: argparse.Namespace) -> dict:
     return {"part": part, "error": f"exit {proc.returncode}: {tail}"}
 
 
-def _usable_cpus() -> int:
-    """The host CPU cores this process may run on (compile times depend on them)."""
-    if hasattr(os, "sched_getaffinity"):
-        return len(os.sched_getaffinity(0))
-    return os.cpu_count() or 1
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="brax_ant")
@@ -149,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or benchmark.ROOT / "benchmarks" / f"startup_{platform_name}.json"
     result = {"preset": args.preset, "changes": args.changes, "parts": records,
               "versions": benchmark._versions(),  # noqa: SLF001
-              "host_cpus": _usable_cpus(),
+              "host_cpus": benchmark.usable_cpus(),
               "date": datetime.datetime.now(datetime.timezone.utc).strftime(
                   "%Y-%m-%d %H:%M UTC")}
     out.parent.mkdir(parents=True, exist_ok=True)

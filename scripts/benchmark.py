@@ -567,6 +567,13 @@ def _versions() -> dict[str, str]:
     return out
 
 
+def usable_cpus() -> int:
+    """The host CPU cores this process may run on (compile times depend on them)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
 def _cache_entries(cache: Path | None) -> set[str]:
     """The programs in JAX's persistent compilation cache folder (its `*-cache` files)."""
     if cache is None or not cache.is_dir():

@@ -25,7 +25,6 @@ import argparse
 import datetime
 import functools
 import json
-import os
 import platform
 import sys
 import time
@@ -221,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     path = Path(args.out)
     report = json.loads(path.read_text()) if path.exists() else {}
     report.update({
-        "machine": f"{os.cpu_count()}-core {platform.machine()} CPU",
+        "machine": f"{benchmark.usable_cpus()}-core {platform.machine()} CPU",
         "device": jax.devices()[0].device_kind, "versions": benchmark._versions(),  # noqa: SLF001
         "env": args.env, "backend": args.backend, "preset": args.preset,
         "shape": {"num_envs": args.num_envs, "brax_unroll_length": args.brax_unroll,
