@@ -5,6 +5,7 @@ import logging
 
 import chex
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -261,6 +262,32 @@ def test_sgd_unroll_changes_speed_only(kl_config, kl_update):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(float(metrics["kl_final"]), float(again_metrics["kl_final"]),
                                rtol=1e-4)
+
+
+@pytest.mark.parametrize("max_grad_norm", [0.0, 0.05])  # 0.05: every step clips
+def test_flat_optimizer_changes_speed_only(max_grad_norm):
+    tree = _config(max_grad_norm=max_grad_norm)
+    flat = tree.replace(flat_optimizer=True)
+    batch = _random_batch(0)
+    results = {}
+    for name, config in (("tree", tree), ("flat", flat)):
+        state = ppo_jax.init(config, jax.random.key(2))
+        results[name] = (state, *ppo_jax.ppo_update(state, batch, config))
+    (tree_state, tree_new, tree_metrics), (flat_state, flat_new, flat_metrics) = (
+        results["tree"], results["flat"])
+    assert _trees_equal(tree_state.params, flat_state.params)
+    # The flat run's Adam moments are one vector each: the tree's leaves concatenated.
+    flat_adam, tree_adam = flat_new.opt_state, tree_new.opt_state
+    assert flat_adam.mu.ndim == 1
+    np.testing.assert_allclose(flat_adam.mu, jax.flatten_util.ravel_pytree(tree_adam.mu)[0],
+                               rtol=1e-5, atol=1e-8)
+    for a, b in zip(_numpy_leaves(tree_new.params), _numpy_leaves(flat_new.params), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    for name in tree_metrics:
+        np.testing.assert_allclose(float(tree_metrics[name]), float(flat_metrics[name]),
+                                   rtol=1e-4, atol=1e-6, err_msg=name)
+    if max_grad_norm:
+        assert float(tree_metrics["grad_norm"]) > max_grad_norm
 
 
 def _beta_rule(beta, kl_mean, target):

@@ -86,6 +86,10 @@ class PPOConfig:
                              "speed knob only, the same advantages; on a GPU each pass of a "
                              "loop costs launches, which matters where GAE is recomputed for "
                              "every minibatch over short segments")
+    flat_optimizer: bool = _field(False, "run the SGD loop on one flat vector of all the "
+                                  "parameters (Adam's moments flat too) instead of a tree of "
+                                  "arrays: a speed knob only, the same updates; fewer, larger "
+                                  "kernels per minibatch step on a GPU")
     total_steps: int = _field(1_000_000, "environment steps of the whole run")
     # Objective.
     objective: str = _field("clip", "surrogate: pg (vanilla policy gradient), cpi (unclipped "

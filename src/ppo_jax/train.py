@@ -18,6 +18,7 @@ from typing import Any
 
 import flax.struct
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import optax
 from brax.envs.base import Env, State
@@ -92,7 +93,7 @@ def _init_state(config: PPOConfig, key: jax.Array, hyper: Hyperparams | None = N
                                       params.policy, obs_stats)
     return TrainState(
         params=params,
-        opt_state=_optimizer(config).init(params),
+        opt_state=_optimizer(config).init(_sgd_params(params, config)[0]),
         obs_stats=obs_stats,
         return_stats=normalization.init(()),
         discounted_return=jnp.zeros((config.num_envs,), jnp.float32),
@@ -166,10 +167,25 @@ def _learning_rate(state: TrainState, config: PPOConfig) -> jax.Array:
     return state.hyper.learning_rate * jnp.maximum(1.0 - progress, 0.0)
 
 
-def _sgd_step(params: Params, opt_state: optax.OptState, minibatch: losses.Minibatch,
+def _sgd_params(params: Params, config: PPOConfig) -> tuple[Any, Any]:
+    """The parameters as the SGD loop carries them, and the map back to the tree.
+
+    With `config.flat_optimizer` one vector (the leaves concatenated, `ravel_pytree`'s
+    order), so that the gradient's norm, the clip, Adam and the step each run once over it
+    instead of once per array; else the tree itself. Adam is elementwise, so both give the
+    same updates. The optimizer state has the carried form."""
+    if not config.flat_optimizer:
+        return params, lambda p: p
+    return jax.flatten_util.ravel_pytree(params)
+
+
+def _sgd_step(params: Any, opt_state: optax.OptState, minibatch: losses.Minibatch,
               state: TrainState, learning_rate: jax.Array, *, networks: Networks,
-              config: PPOConfig):
-    loss_fn = functools.partial(losses.ppo_loss, networks=networks, config=config)
+              config: PPOConfig, unravel: Any):
+    """One minibatch step on the carried parameters (see `_sgd_params`)."""
+    def loss_fn(carried, *args):
+        return losses.ppo_loss(unravel(carried), *args, networks=networks, config=config)
+
     grads, metrics = jax.grad(loss_fn, has_aux=True)(params, minibatch, state.hyper,
                                                      state.kl_beta)
     grad_norm = optax.tree.norm(grads)
@@ -272,8 +288,9 @@ def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
     num_units = samples.values.shape[0]  # transitions, or whole segments
     learning_rate = _learning_rate(state, config)
     key, epochs_key = jax.random.split(state.key)
+    carried, unravel = _sgd_params(state.params, config)
     sgd_step = functools.partial(_sgd_step, state=state, learning_rate=learning_rate,
-                                 networks=networks, config=config)
+                                 networks=networks, config=config, unravel=unravel)
 
     def minibatch_step(carry, minibatch):
         params, opt_state = carry
@@ -289,7 +306,8 @@ def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
                             unroll=min(config.sgd_unroll, config.num_minibatches))
 
     (params, opt_state), sgd_metrics = jax.lax.scan(
-        epoch, (state.params, state.opt_state), jax.random.split(epochs_key, config.num_epochs))
+        epoch, (carried, state.opt_state), jax.random.split(epochs_key, config.num_epochs))
+    params = unravel(params)
     metrics = jax.tree.map(jnp.mean, sgd_metrics)
     metrics["first_ratio"] = sgd_metrics["ratio_mean"][0, 0]
 
