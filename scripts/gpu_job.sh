@@ -8,7 +8,8 @@
 # installs the carried wheels (.whl/, see ../shared/GPU.md) into /tmp/site and launches the
 # jobs named in JOBS (default "t1"), in order, detached. Every call ends by packing what the
 # job has written so far (out/: logs, Table 1 folders, benchmark JSON) into $OUT/results.tgz,
-# so a machine taken back mid-job still returns the finished parts of the last call.
+# so a machine taken back mid-job still returns the finished parts of the last call; while
+# it waits it packs every 60 s too, for a call that is cut short.
 #
 # Jobs (each writes out/<job>.log and its own files under out/):
 #   t1         reproduce_paper.py --experiment table1 --reset rollout --fresh  (T1_TASKS, T1_ARGS)
@@ -31,15 +32,15 @@ WORK=/tmp/work
 
 pack() {
     [ -n "${OUT:-}" ] || return 0
-    (cd "$WORK" && date -u +"packed %H:%M:%S" >> out/job.log &&
-     tar czf "$OUT/results.tgz" out)
-    tail -n 40 "$WORK/out/job.log"
+    (cd "$WORK" && { [ "${1:-}" = quiet ] || date -u +"packed %H:%M:%S" >> out/job.log; } &&
+     tar czf "$OUT/results.tmp.tgz" out && mv "$OUT/results.tmp.tgz" "$OUT/results.tgz")
 }
 
-wait_job() {
-    local until=$((SECONDS + wait_s))
+wait_job() {  # packs every 60 s too, in case the call is cut short
+    local until=$((SECONDS + wait_s)) next_pack=$((SECONDS + 60))
     while [ $SECONDS -lt $until ]; do
         grep -q '^job.end' "$WORK/out/job.log" 2>/dev/null && break
+        if [ $SECONDS -ge $next_pack ]; then pack quiet; next_pack=$((SECONDS + 60)); fi
         sleep 5
     done
 }
@@ -115,8 +116,8 @@ start)
         > out/job.log
     export JOBS T1_TASKS T1_ARGS BENCH_ROWS BENCH_BUDGET BENCH_ARGS SOLVER_ARGS AB_SETS AB_XLA
     setsid nohup bash "$WORK/scripts/gpu_job.sh" run 0 < /dev/null > out/driver.log 2>&1 &
-    wait_job; pack ;;
-poll) wait_job; pack ;;
+    wait_job; pack; tail -n 40 "$WORK/out/job.log" ;;
+poll) wait_job; pack; tail -n 40 "$WORK/out/job.log" ;;
 run) run_jobs ;;
 *) echo "gpu_job.sh: unknown mode '$mode' (start, poll)" >&2; exit 2 ;;
 esac
