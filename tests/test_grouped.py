@@ -49,7 +49,8 @@ def test_each_group_computes_what_it_would_alone():
 
 @pytest.mark.parametrize("change, field", [(dict(num_envs=8), "num_envs"),
                                            (dict(unroll_length=8), "unroll_length"),
-                                           (dict(env="cartpole"), "env")])
+                                           (dict(env="cartpole"), "env"),
+                                           (dict(flat_optimizer=True), "flat_optimizer")])
 def test_groups_must_share_the_rollout(change, field):
     with pytest.raises(ValueError, match=f"group 1 differs from group 0 in {field}"):
         ppo_jax.make_grouped_train([PPO, dataclasses.replace(A2C, **change)])

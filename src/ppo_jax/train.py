@@ -506,7 +506,7 @@ ROLLOUT_FIELDS = ("env", "backend", "solver_loop", "episode_length", "reset",
                   "nan_termination", "num_envs", "unroll_length", "total_steps",
                   "normalize_observations", "obs_clip", "normalize_rewards", "reward_clip",
                   "squash", "policy_hidden", "value_hidden", "activation", "policy_std",
-                  "min_std", "init_log_std", "kernel_init")
+                  "min_std", "init_log_std", "kernel_init", "flat_optimizer")
 
 
 def _check_groups(configs: tuple[PPOConfig, ...]) -> None:
