@@ -30,10 +30,11 @@ mode=${1:?usage: gpu_job.sh start|poll SECONDS}
 wait_s=${2:-540}
 WORK=/tmp/work
 
-pack() {
+pack() {  # `pack quiet`: no stamp in the log and no tail of it
     [ -n "${OUT:-}" ] || return 0
     (cd "$WORK" && { [ "${1:-}" = quiet ] || date -u +"packed %H:%M:%S" >> out/job.log; } &&
      tar czf "$OUT/results.tmp.tgz" out && mv "$OUT/results.tmp.tgz" "$OUT/results.tgz")
+    [ "${1:-}" = quiet ] || tail -n 40 "$WORK/out/job.log"
 }
 
 wait_job() {  # packs every 60 s too, in case the call is cut short
@@ -116,8 +117,8 @@ start)
         > out/job.log
     export JOBS T1_TASKS T1_ARGS BENCH_ROWS BENCH_BUDGET BENCH_ARGS SOLVER_ARGS AB_SETS AB_XLA
     setsid nohup bash "$WORK/scripts/gpu_job.sh" run 0 < /dev/null > out/driver.log 2>&1 &
-    wait_job; pack; tail -n 40 "$WORK/out/job.log" ;;
-poll) wait_job; pack; tail -n 40 "$WORK/out/job.log" ;;
+    wait_job; pack ;;
+poll) wait_job; pack ;;
 run) run_jobs ;;
 *) echo "gpu_job.sh: unknown mode '$mode' (start, poll)" >&2; exit 2 ;;
 esac
