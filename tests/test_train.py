@@ -483,3 +483,29 @@ def test_update_step_refuses_a_state_of_another_num_envs():
     with pytest.raises(ValueError, match=f"^state: holds {_config().num_envs} envs but the "
                                          f"config's num_envs is {other.num_envs}"):
         ppo_jax.make_update_step(other)(state)
+
+
+@pytest.mark.parametrize("changes", [{}, dict(env="brax/inverted_pendulum", backend="mjx")])
+def test_init_compiled_for_a_short_compile_gives_the_same_state(changes):
+    """`init`'s program is built with `init_compiler_options` (a cheaper compile); its state
+    is the default-compiled one's up to float32 rounding, keys and counters exactly."""
+    from ppo_jax import train
+    config = _config(**changes)
+    ours = _numpy_leaves(ppo_jax.init(config, 3))
+    plain = _numpy_leaves(jax.jit(lambda key: train._init_state(config, key))(
+        jax.random.key(3)))
+    assert len(ours) == len(plain)
+    for a, b in zip(ours, plain, strict=True):
+        if np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+        else:
+            np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("platform", ["cpu", "gpu", "tpu"])
+def test_init_compiler_options_are_options_xla_knows(platform):
+    """Each platform's set parses (a misspelt XLA option fails the compile on any backend)."""
+    from ppo_jax.train import init_compiler_options
+    options = init_compiler_options(platform)
+    assert platform == "tpu" or options
+    jax.jit(lambda x: x + 1, compiler_options=options or None).lower(1.0).compile()

@@ -125,7 +125,11 @@ def init(config: PPOConfig, key: jax.Array | int, hyper: Hyperparams | None = No
                         f"{type(key).__name__} {getattr(key, 'shape', '')} "
                         f"{getattr(key, 'dtype', '')}".rstrip() + " (for several runs, "
                         "jax.vmap over the keys)")
-    return _initializer(config, sharding.resolve_mesh(config))(key, hyper)
+    plain, short_compile = _initializer(config, sharding.resolve_mesh(config))
+    # The options apply to a top-level program only (JAX refuses them on a nested jit):
+    # under a trace (jit, vmap, eval_shape) init is part of the caller's program.
+    traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((key, hyper)))
+    return (plain if traced else short_compile)(key, hyper)
 
 
 def _is_one_key(key: Any) -> bool:
@@ -139,19 +143,37 @@ def _is_one_key(key: Any) -> bool:
 
 
 @functools.lru_cache(maxsize=32)
-def _initializer(config: PPOConfig, mesh: Mesh | None) -> Any:
-    """The jitted `(key, hyper) -> TrainState`, laid out for `mesh` when given; one per
-    (config, mesh), so repeated `init`s with the same config reuse its compile.
+def _initializer(config: PPOConfig, mesh: Mesh | None) -> tuple[Any, Any]:
+    """The jitted `(key, hyper) -> TrainState`, laid out for `mesh` when given, twice: as
+    it is, and compiled with `init_compiler_options` (for top-level calls); one pair per
+    (config, mesh), so repeated `init`s with the same config reuse their compiles.
 
     One compiled program, not op-by-op dispatch: for a Brax env the eager reset compiles
     each of its many small ops on its own (brax/ant on mjx, 256 envs, 2-core CPU: 52.7 s
     eager against 17.6 s jitted for the first init).
     """
     evaluate.check_inline(config, None, mesh)  # the interval: by _init_state, with its env
-    if mesh is None:
-        return jax.jit(functools.partial(_init_state, config))
-    shardings = _state_shardings(config, mesh)
-    return jax.jit(functools.partial(_init_state, config), out_shardings=shardings)
+    platform = mesh.devices.flat[0].platform if mesh is not None else jax.default_backend()
+    options = init_compiler_options(platform) or None
+    fn = functools.partial(_init_state, config)
+    shardings = {} if mesh is None else {"out_shardings": _state_shardings(config, mesh)}
+    return (jax.jit(fn, **shardings),
+            jax.jit(fn, **shardings, compiler_options=options))
+
+
+def init_compiler_options(platform: str) -> dict[str, Any]:
+    """XLA options for `init`'s program on `platform` ("cpu", "gpu", ...): built for a short
+    compile rather than a fast run, since it runs once a run and its compile is on the
+    start's critical path, beside the update step's (a Brax env's batched reset is most of
+    it). On the CPU, no LLVM optimisation of its kernels (brax/ant at 64 envs on this
+    project's 2-core CPU: 8.2-9.8 s -> 5.2-5.7 s on mjx, 5.6-7.2 s -> 3.4-3.8 s on
+    generalized; benchmarks/RESULTS.md); on GPUs, no GEMM autotuning. The state comes out
+    equal up to float32 rounding (tests/test_train.py)."""
+    if platform == "cpu":
+        return {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+    if platform in ("gpu", "cuda", "rocm"):
+        return {"xla_gpu_autotune_level": 0}
+    return {}
 
 
 def _state_shardings(config: PPOConfig, mesh: Mesh) -> Any:
