@@ -485,18 +485,20 @@ def test_update_step_refuses_a_state_of_another_num_envs():
         ppo_jax.make_update_step(other)(state)
 
 
+@pytest.mark.parametrize("short", [True, False])
 @pytest.mark.parametrize("changes", [{}, dict(env="brax/inverted_pendulum", backend="mjx")])
-def test_init_compiled_for_a_short_compile_gives_the_same_state(changes):
-    """`init`'s program is built with `init_compiler_options` (a cheaper compile); its state
-    is the default-compiled one's up to float32 rounding, keys and counters exactly."""
+def test_init_compiled_for_a_short_compile_gives_the_same_state(changes, short):
+    """With `short_init_compile` (the default) `init`'s program is built with
+    `init_compiler_options`, a cheaper compile: its state is the default-compiled one's up to
+    float32 rounding, keys and counters exactly. Without it, it is that program."""
     from ppo_jax import train
-    config = _config(**changes)
+    config = _config(**changes, short_init_compile=short)
     ours = _numpy_leaves(ppo_jax.init(config, 3))
     plain = _numpy_leaves(jax.jit(lambda key: train._init_state(config, key))(
         jax.random.key(3)))
     assert len(ours) == len(plain)
     for a, b in zip(ours, plain, strict=True):
-        if np.issubdtype(a.dtype, np.floating):
+        if short and np.issubdtype(a.dtype, np.floating):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
         else:
             np.testing.assert_array_equal(a, b)

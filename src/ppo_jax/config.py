@@ -90,6 +90,11 @@ class PPOConfig:
                                   "parameters (Adam's moments flat too) instead of a tree of "
                                   "arrays: a speed knob only, the same updates; fewer, larger "
                                   "kernels per minibatch step on a GPU")
+    short_init_compile: bool = _field(True, "compile init's program, which runs once, for a "
+                                      "short compile (train.init_compiler_options: on the "
+                                      "CPU no LLVM optimisation, on GPUs no GEMM "
+                                      "autotuning): a start-up knob only, the same state "
+                                      "up to float32 rounding")
     total_steps: int = _field(1_000_000, "environment steps of the whole run")
     # Objective.
     objective: str = _field("clip", "surrogate: pg (vanilla policy gradient), cpi (unclipped "

@@ -145,8 +145,9 @@ def _is_one_key(key: Any) -> bool:
 @functools.lru_cache(maxsize=32)
 def _initializer(config: PPOConfig, mesh: Mesh | None) -> tuple[Any, Any]:
     """The jitted `(key, hyper) -> TrainState`, laid out for `mesh` when given, twice: as
-    it is, and compiled with `init_compiler_options` (for top-level calls); one pair per
-    (config, mesh), so repeated `init`s with the same config reuse their compiles.
+    it is, and compiled with `init_compiler_options` where `config.short_init_compile` (for
+    top-level calls); one pair per (config, mesh), so repeated `init`s with the same config
+    reuse their compiles.
 
     One compiled program, not op-by-op dispatch: for a Brax env the eager reset compiles
     each of its many small ops on its own (brax/ant on mjx, 256 envs, 2-core CPU: 52.7 s
@@ -154,7 +155,7 @@ def _initializer(config: PPOConfig, mesh: Mesh | None) -> tuple[Any, Any]:
     """
     evaluate.check_inline(config, None, mesh)  # the interval: by _init_state, with its env
     platform = mesh.devices.flat[0].platform if mesh is not None else jax.default_backend()
-    options = init_compiler_options(platform) or None
+    options = (init_compiler_options(platform) if config.short_init_compile else {}) or None
     fn = functools.partial(_init_state, config)
     shardings = {} if mesh is None else {"out_shardings": _state_shardings(config, mesh)}
     return (jax.jit(fn, **shardings),
