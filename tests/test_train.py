@@ -477,6 +477,21 @@ def test_init_takes_a_raw_key_and_vmaps_over_keys():
     assert states.iteration.shape == (2,)
 
 
+def test_init_inside_the_callers_jit():
+    """Under jit and eval_shape init is part of the caller's program, whether its key is
+    a tracer or a concrete key the function closes over (no compile options there)."""
+    config = _config()
+    key = jax.random.key(4)
+    alone = ppo_jax.init(config, key)
+    inside = jax.jit(lambda: ppo_jax.init(config, key))()
+    assert int(inside.iteration) == 0
+    np.testing.assert_allclose(_numpy_leaves(inside.params)[0], _numpy_leaves(alone.params)[0],
+                               rtol=1e-5, atol=1e-6)
+    assert jax.jit(lambda k: ppo_jax.init(config, k))(key).iteration.shape == ()
+    shapes = jax.eval_shape(lambda: ppo_jax.init(config, key))
+    assert shapes.discounted_return.shape == (config.num_envs,)
+
+
 def test_update_step_refuses_a_state_of_another_num_envs():
     state = ppo_jax.init(_config(), 0)
     other = _config(num_envs=2 * _config().num_envs)

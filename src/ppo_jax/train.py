@@ -126,10 +126,11 @@ def init(config: PPOConfig, key: jax.Array | int, hyper: Hyperparams | None = No
                         f"{getattr(key, 'dtype', '')}".rstrip() + " (for several runs, "
                         "jax.vmap over the keys)")
     plain, short_compile = _initializer(config, sharding.resolve_mesh(config))
-    # The options apply to a top-level program only (JAX refuses them on a nested jit):
-    # under a trace (jit, vmap, eval_shape) init is part of the caller's program.
-    traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((key, hyper)))
-    return (plain if traced else short_compile)(key, hyper)
+    # Compile options apply to a top-level program only (JAX refuses them on a jit staged
+    # into another: init called under jit or eval_shape, where it is part of the caller's
+    # program). There a new constant is a tracer, whatever the arguments are.
+    staged = isinstance(jnp.zeros(()), jax.core.Tracer)
+    return (plain if staged else short_compile)(key, hyper)
 
 
 def _is_one_key(key: Any) -> bool:
