@@ -356,8 +356,7 @@ def test_ppo_clip_learns_probe_target():
     # At this learning rate a seed can relapse for a few iterations (this project's 2-core
     # CPU, 2026-12-20): of 16 seeds, one ended at -1.65 over its last 5 at 60 iterations; and
     # in one CI run (the suite's other tests before it) seed 0 ended at -0.54 where alone it
-    # ends at -0.07. So most seeds must
-    # reach the target and none may stay near the start.
+    # ends at -0.07. So most seeds must reach the target and none may stay near the start.
     final = returns[:, -5:].mean(axis=1)
     assert np.median(final) > -0.5, final
     assert np.all(final > -2.0), final

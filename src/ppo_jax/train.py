@@ -147,8 +147,8 @@ def _is_one_key(key: Any) -> bool:
 def _initializer(config: PPOConfig, mesh: Mesh | None) -> tuple[Any, Any]:
     """The jitted `(key, hyper) -> TrainState`, laid out for `mesh` when given, twice: as
     it is, and compiled with `init_compiler_options` where `config.short_init_compile` (for
-    top-level calls); one pair per (config, mesh), so repeated `init`s with the same config
-    reuse their compiles.
+    top-level calls; the same one where that is off or the platform has no options); one
+    pair per (config, mesh), so repeated `init`s with the same config reuse their compiles.
 
     One compiled program, not op-by-op dispatch: for a Brax env the eager reset compiles
     each of its many small ops on its own (brax/ant on mjx, 256 envs, 2-core CPU: 52.7 s
@@ -156,11 +156,11 @@ def _initializer(config: PPOConfig, mesh: Mesh | None) -> tuple[Any, Any]:
     """
     evaluate.check_inline(config, None, mesh)  # the interval: by _init_state, with its env
     platform = mesh.devices.flat[0].platform if mesh is not None else jax.default_backend()
-    options = (init_compiler_options(platform) if config.short_init_compile else {}) or None
+    options = init_compiler_options(platform) if config.short_init_compile else {}
     fn = functools.partial(_init_state, config)
     shardings = {} if mesh is None else {"out_shardings": _state_shardings(config, mesh)}
-    return (jax.jit(fn, **shardings),
-            jax.jit(fn, **shardings, compiler_options=options))
+    plain = jax.jit(fn, **shardings)
+    return plain, (jax.jit(fn, **shardings, compiler_options=options) if options else plain)
 
 
 def init_compiler_options(platform: str) -> dict[str, Any]:
@@ -168,7 +168,7 @@ def init_compiler_options(platform: str) -> dict[str, Any]:
     compile rather than a fast run, since it runs once a run and its compile is on the
     start's critical path, beside the update step's (a Brax env's batched reset is most of
     it). On the CPU, no LLVM optimisation of its kernels (brax/ant at 64 envs on this
-    project's 2-core CPU: 8.2-9.8 s -> 5.2-5.7 s on mjx, 5.6-7.2 s -> 3.4-3.8 s on
+    project's 2-core CPU, 2026-12-20: 8.2-9.8 s -> 5.2-5.7 s on mjx, 5.6-7.2 s -> 3.4-3.8 s on
     generalized; benchmarks/RESULTS.md); on GPUs, no GEMM autotuning. The state comes out
     equal up to float32 rounding (tests/test_train.py)."""
     if platform == "cpu":
