@@ -19,10 +19,11 @@
 #   startpair  ppo-jax-train on ant/generalized, 2 iterations, cold and warm compile cache
 #   solver     bench_solver_loop.py (SOLVER_ARGS)
 #   startup    bench_startup.py on brax_ant, generalized and mjx: where the start goes
-#   ab         benchmark.py --no-brax on BENCH_ROWS (default ant/mjx) once per variant of
+#   ab         benchmark.py --no-brax on AB_ROWS (default BENCH_ROWS, else ant/mjx) with AB_ARGS
+#              (default --quick), once per variant of
 #              AB_SETS: variants split by ';', each a comma-separated list of FIELD=VALUE for
 #              --set (default "gae_unroll=1;gae_unroll=5;gae_unroll=5,sgd_unroll=4"): out/ab_<i>
-#   xla        benchmark.py --no-brax on BENCH_ROWS (default ant/mjx) once per XLA_FLAGS value
+#   xla        benchmark.py --no-brax on AB_ROWS (as ab) once per XLA_FLAGS value
 #              of AB_XLA, split by ';' ('-': none; default: none, no autotuning, no Triton
 #              GEMMs, command buffers for while loops and conditionals too): out/xla_<i>
 set -uo pipefail
@@ -81,7 +82,8 @@ mujoco.__version__)" >> out/job.log 2>&1
                 sets=(); IFS=',' read -ra fields <<< "$variant"
                 for f in "${fields[@]}"; do sets+=(--set "$f"); done
                 $py scripts/benchmark.py --gpu --no-merge --no-brax --out "out/ab_$i" \
-                    --rows "${BENCH_ROWS:-ant/mjx}" "${sets[@]}" ${BENCH_ARGS:-} \
+                    --rows "${AB_ROWS:-${BENCH_ROWS:-ant/mjx}}" "${sets[@]}" \
+                    ${AB_ARGS:---quick} \
                     > "out/ab_$i.log" 2>&1
                 echo "ab_$i: $variant" >> out/job.log; i=$((i + 1))
             done ;;
@@ -89,7 +91,8 @@ mujoco.__version__)" >> out/job.log 2>&1
             for variant in "${variants[@]}"; do
                 [ "$variant" = "-" ] && variant=""
                 XLA_FLAGS="$variant" $py scripts/benchmark.py --gpu --no-merge --no-brax \
-                    --out "out/xla_$i" --rows "${BENCH_ROWS:-ant/mjx}" ${BENCH_ARGS:-} \
+                    --out "out/xla_$i" --rows "${AB_ROWS:-${BENCH_ROWS:-ant/mjx}}" \
+                    ${AB_ARGS:---quick} \
                     > "out/xla_$i.log" 2>&1
                 echo "xla_$i: XLA_FLAGS='$variant'" >> out/job.log; i=$((i + 1))
             done ;;
@@ -115,7 +118,8 @@ start)
         --target /tmp/site .whl/*.whl > out/pip.log 2>&1 || { cat out/pip.log; exit 1; }
     echo "# $(date -u +%F) JOBS='${JOBS:-t1}' T1_TASKS='${T1_TASKS:-}' BENCH_ROWS='${BENCH_ROWS:-}'" \
         > out/job.log
-    export JOBS T1_TASKS T1_ARGS BENCH_ROWS BENCH_BUDGET BENCH_ARGS SOLVER_ARGS AB_SETS AB_XLA
+    export JOBS T1_TASKS T1_ARGS BENCH_ROWS BENCH_BUDGET BENCH_ARGS SOLVER_ARGS AB_SETS AB_XLA \
+        AB_ROWS AB_ARGS
     setsid nohup bash "$WORK/scripts/gpu_job.sh" run 0 < /dev/null > out/driver.log 2>&1 &
     wait_job; pack ;;
 poll) wait_job; pack ;;
