@@ -20,7 +20,7 @@
 #   solver     bench_solver_loop.py (SOLVER_ARGS)
 #   startup    bench_startup.py on brax_ant, generalized and mjx: where the start goes
 #   ab         benchmark.py --no-brax on AB_ROWS (default BENCH_ROWS, else ant/mjx) with AB_ARGS
-#              (default --quick), once per variant of
+#              (default --quick; AB_ARGS="" for none), once per variant of
 #              AB_SETS: variants split by ';', each a comma-separated list of FIELD=VALUE for
 #              --set (default "gae_unroll=1;gae_unroll=5;gae_unroll=5,sgd_unroll=4"): out/ab_<i>
 #   xla        benchmark.py --no-brax on AB_ROWS (as ab) once per XLA_FLAGS value
@@ -83,7 +83,7 @@ mujoco.__version__)" >> out/job.log 2>&1
                 for f in "${fields[@]}"; do sets+=(--set "$f"); done
                 $py scripts/benchmark.py --gpu --no-merge --no-brax --out "out/ab_$i" \
                     --rows "${AB_ROWS:-${BENCH_ROWS:-ant/mjx}}" "${sets[@]}" \
-                    ${AB_ARGS:---quick} \
+                    ${AB_ARGS---quick} \
                     > "out/ab_$i.log" 2>&1
                 echo "ab_$i: $variant" >> out/job.log; i=$((i + 1))
             done ;;
@@ -92,7 +92,7 @@ mujoco.__version__)" >> out/job.log 2>&1
                 [ "$variant" = "-" ] && variant=""
                 XLA_FLAGS="$variant" $py scripts/benchmark.py --gpu --no-merge --no-brax \
                     --out "out/xla_$i" --rows "${AB_ROWS:-${BENCH_ROWS:-ant/mjx}}" \
-                    ${AB_ARGS:---quick} \
+                    ${AB_ARGS---quick} \
                     > "out/xla_$i.log" 2>&1
                 echo "xla_$i: XLA_FLAGS='$variant'" >> out/job.log; i=$((i + 1))
             done ;;
