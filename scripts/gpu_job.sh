@@ -51,6 +51,7 @@ run_jobs() {
     cd "$WORK" || exit 1
     export PYTHONPATH=/tmp/site:$WORK/src:$WORK
     local py=python3 cc=/tmp/cc
+    local ab_rows=${AB_ROWS:-${BENCH_ROWS:-ant/mjx}} ab_args=${AB_ARGS---quick}  # ab, xla
     stamp() { echo "$1 $(date -u +%H:%M:%S)" >> out/job.log; }
     $py -c "import jax, brax, mujoco; print(jax.__version__, jax.devices(), brax.__version__,
 mujoco.__version__)" >> out/job.log 2>&1
@@ -82,8 +83,7 @@ mujoco.__version__)" >> out/job.log 2>&1
                 sets=(); IFS=',' read -ra fields <<< "$variant"
                 for f in "${fields[@]}"; do sets+=(--set "$f"); done
                 $py scripts/benchmark.py --gpu --no-merge --no-brax --out "out/ab_$i" \
-                    --rows "${AB_ROWS:-${BENCH_ROWS:-ant/mjx}}" "${sets[@]}" \
-                    ${AB_ARGS---quick} \
+                    --rows "$ab_rows" "${sets[@]}" $ab_args \
                     > "out/ab_$i.log" 2>&1
                 echo "ab_$i: $variant" >> out/job.log; i=$((i + 1))
             done ;;
@@ -91,8 +91,7 @@ mujoco.__version__)" >> out/job.log 2>&1
             for variant in "${variants[@]}"; do
                 [ "$variant" = "-" ] && variant=""
                 XLA_FLAGS="$variant" $py scripts/benchmark.py --gpu --no-merge --no-brax \
-                    --out "out/xla_$i" --rows "${AB_ROWS:-${BENCH_ROWS:-ant/mjx}}" \
-                    ${AB_ARGS---quick} \
+                    --out "out/xla_$i" --rows "$ab_rows" $ab_args \
                     > "out/xla_$i.log" 2>&1
                 echo "xla_$i: XLA_FLAGS='$variant'" >> out/job.log; i=$((i + 1))
             done ;;
