@@ -574,6 +574,24 @@ def usable_cpus() -> int:
     return os.cpu_count() or 1
 
 
+def cpu_model() -> str:
+    """The host CPU's model name and widest vector extension ("AMD EPYC, avx2"): float
+    results of the same program can differ between CPUs, so runs compared across sessions
+    name theirs."""
+    name, flags = platform.processor() or platform.machine(), set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                name = value.strip()
+            elif key.strip() == "flags":
+                flags = set(value.split())
+    except OSError:
+        pass
+    widest = next((f for f in ("avx512f", "avx2", "avx") if f in flags), None)
+    return f"{name}, {widest}" if widest else name
+
+
 def _cache_entries(cache: Path | None) -> set[str]:
     """The programs in JAX's persistent compilation cache folder (its `*-cache` files)."""
     if cache is None or not cache.is_dir():

@@ -214,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     name = args.name or "_".join([args.run] + [f"{k}={v}" for k, v in changes.items()]
                                  + (["brax_advantages"] if args.brax_advantages else []))
     result = run_brax(args) if args.run == "brax" else run_ours(args, changes)
-    result.update(seed=args.seed,
+    result.update(seed=args.seed, cpu=benchmark.cpu_model(),
                   date=datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"))
 
     path = Path(args.out)
