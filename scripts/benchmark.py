@@ -710,14 +710,19 @@ def parse_changes(items: list[str]) -> dict[str, Any]:
 
 def default_backend() -> str:
     """JAX's default backend, asked in a child process: the parent must not initialise the
-    GPU, or JAX would reserve most of its memory before the workers start."""
+    GPU, or JAX would reserve most of its memory before the workers start. Where JAX cannot
+    start (an XLA flag it does not know, say), "unknown" with the child's last line of error
+    output, so that the reason reaches the user."""
     try:
         done = subprocess.run([sys.executable, "-c", "import jax; print(jax.default_backend())"],
                               capture_output=True, text=True, timeout=300)
     except subprocess.TimeoutExpired:
-        return "unknown"
+        return "unknown (asking JAX for its backend took over 300 s)"
     lines = done.stdout.split()
-    return lines[-1] if done.returncode == 0 and lines else "unknown"
+    if done.returncode == 0 and lines:
+        return lines[-1]
+    errors = [line.strip() for line in done.stderr.splitlines() if line.strip()]
+    return f"unknown ({errors[-1][:300] if errors else f'exit status {done.returncode}'})"
 
 
 def run_parent(args: argparse.Namespace, rows: list[Row]) -> int:

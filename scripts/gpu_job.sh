@@ -85,7 +85,7 @@ mujoco.__version__)" >> out/job.log 2>&1
                 $py scripts/benchmark.py --gpu --no-merge --no-brax --out "out/ab_$i" \
                     --rows "$ab_rows" "${sets[@]}" $ab_args \
                     > "out/ab_$i.log" 2>&1
-                echo "ab_$i: $variant" >> out/job.log; i=$((i + 1))
+                echo "ab_$i: $variant rc=$?" >> out/job.log; i=$((i + 1))
             done ;;
         xla) i=0; IFS=';' read -ra variants <<< "${AB_XLA:--;--xla_gpu_autotune_level=0;--xla_gpu_enable_triton_gemm=false;--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL}"
             for variant in "${variants[@]}"; do
@@ -93,7 +93,7 @@ mujoco.__version__)" >> out/job.log 2>&1
                 XLA_FLAGS="$variant" $py scripts/benchmark.py --gpu --no-merge --no-brax \
                     --out "out/xla_$i" --rows "$ab_rows" $ab_args \
                     > "out/xla_$i.log" 2>&1
-                echo "xla_$i: XLA_FLAGS='$variant'" >> out/job.log; i=$((i + 1))
+                echo "xla_$i: XLA_FLAGS='$variant' rc=$?" >> out/job.log; i=$((i + 1))
             done ;;
         startup) for backend in generalized mjx; do
                 $py scripts/bench_startup.py --preset brax_ant --set backend=$backend \

@@ -298,6 +298,17 @@ def test_benchmark_a_row_with_the_while_solver_loop_is_a_row_of_its_own(tmp_path
         "ant/generalized/4096/while": "while", "ant/mjx/4096": ppo_jax.PPOConfig.solver_loop}
 
 
+def test_benchmark_gpu_names_why_jax_has_no_backend(monkeypatch, capsys):
+    # An XLA flag that XLA does not know stops JAX from starting; the error says so.
+    benchmark = _script("benchmark")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_no_such_flag=true")
+    with pytest.raises(SystemExit) as exit_info:
+        benchmark.main(["--gpu", "--rows", "ant/mjx"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "default backend here is unknown (" in err and "--xla_no_such_flag" in err, err
+
+
 def test_benchmark_set_changes_the_preset_in_a_row_of_its_own(tmp_path, monkeypatch, capsys):
     benchmark = _script("benchmark")
     seen = []
