@@ -41,6 +41,7 @@ import json
 import math
 import os
 import platform
+import statistics
 import subprocess
 import sys
 import time
@@ -75,6 +76,7 @@ class Row:
     brax_budget_s: float = 150.0
     solver_loop: str | None = None  # ours and raw on generalized; None: the preset's
     config_changes: dict[str, Any] | None = None  # --set FIELD=VALUE, over the preset
+    start_only: bool = False      # a worker that stops after the first iterations (--start-repeats)
 
     @property
     def name(self) -> str:
@@ -341,8 +343,8 @@ def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) ->
     config = _ours_config(row)
     _log(f"ours {row.name}: start ({config.batch_size} transitions per iteration)")
     state, r = _train_ours(row, config, target_s=row.target_s,
-                           min_iterations=row.min_iterations,
-                           max_iterations=row.max_iterations)
+                           min_iterations=2 if row.start_only else row.min_iterations,
+                           max_iterations=2 if row.start_only else row.max_iterations)
     rec.set(ours_sps=r["sps"], ours_iteration_s=r["iteration_s"],
             ours_iteration_s_spread=r["iteration_s_spread"], ours_compile_s=r["compile_s"],
             ours_init_s=r["init_s"],
@@ -355,6 +357,8 @@ def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) ->
             solver_loop=config.solver_loop)
     _log(f"ours {row.name}: {r['sps']:,.0f} steps/s, compile {r['compile_s']:.1f} s, "
          f"first iteration {r['first_done'] - launched:.1f} s after launch")
+    if row.start_only:
+        return
 
     def remaining() -> float:
         return budget_end - _now()
@@ -659,6 +663,49 @@ def _spawn(kind: str, row: Row, out_dir: Path, timeout_s: float, log,
     return data
 
 
+def repeat_starts(row: Row, data: dict[str, Any], repeats: int, deadline: float,
+                  out_dir: Path, log, *, brax: bool, cache: Path | None = None) -> list[str]:
+    """The start to the first iteration over `repeats` fresh processes of each trainer: the
+    row's own workers and `repeats - 1` more rounds of start-only workers, the order turned
+    round every other round (Brax first in odd rounds), so that neither a cold first process
+    on a fresh machine nor a drift in the machine's speed falls on one trainer alone. Sets
+    `<kind>_first_iter_s` to the median over the processes and keeps each one's figures in
+    `<kind>_start_runs`; returns the errors."""
+    kinds = ("ours", "brax") if brax else ("ours",)
+    fields = {"ours": ("first_iter_s", "init_s", "compile_s"),
+              "brax": ("first_iter_s", "compile_s")}
+
+    def start(kind: str, got: dict[str, Any]) -> dict[str, float] | None:
+        if got.get(f"{kind}_first_iter_s") is None:
+            return None
+        return {f: got[f"{kind}_{f}"] for f in fields[kind] if got.get(f"{kind}_{f}") is not None}
+
+    runs = {k: [r] if (r := start(k, data)) else [] for k in kinds}
+    probe = dataclasses.replace(row, start_only=True, evaluate=False, reset_variants=False,
+                                sgd_breakdown=False)
+    errors: list[str] = []
+    for i in range(1, repeats):
+        for kind in (kinds[::-1] if i % 2 else kinds):
+            left = deadline - _now()
+            if left < 30:
+                errors.append(f"start repeats: out of time budget in round {i + 1} of {repeats}")
+                break
+            budget = row.ours_budget_s if kind == "ours" else row.brax_budget_s
+            extra = {"iterations": 2} if kind == "brax" else {}
+            got = _spawn(kind, probe, out_dir, min(budget, left - 5), log, cache=cache, **extra)
+            errors += [f"start repeat {i}: {e}" for e in got.get("errors", [])]
+            if r := start(kind, got):
+                runs[kind].append(r)
+        else:
+            continue
+        break
+    for kind, values in runs.items():
+        data[f"{kind}_start_runs"] = values
+        if values:
+            data[f"{kind}_first_iter_s"] = statistics.median(v["first_iter_s"] for v in values)
+    return errors
+
+
 def _ratio(a: Any, b: Any) -> float | None:
     return a / b if isinstance(a, (int, float)) and isinstance(b, (int, float)) and b else None
 
@@ -777,6 +824,9 @@ def run_parent(args: argparse.Namespace, rows: list[Row]) -> int:
             data.update(brax)
         else:
             errors.append("brax skipped: out of time budget")
+        if args.start_repeats > 1:
+            errors += repeat_starts(row, data, args.start_repeats, deadline, out_dirs[0], log,
+                                    brax=not args.no_brax, cache=args.compile_cache)
         data["errors"] = errors
         data["ours_over_raw"] = _ratio(data.get("ours_sps"), data.get("raw_sps"))
         data["ours_over_brax"] = _ratio(data.get("ours_sps"), data.get("brax_sps"))
@@ -871,7 +921,8 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
         "every slot restarts from its first state, Brax's behaviour; `random`: a fresh start",
         "every episode, an env.reset computed every step). start->1st iter: from the worker",
         "process's launch (imports and compile included) to the end of the first training",
-        "iteration. start: `cold` (every program compiled), `warm` where the workers loaded",
+        "iteration (with `--start-repeats N`, the median over N fresh processes of each",
+        "trainer). start: `cold` (every program compiled), `warm` where the workers loaded",
         "their programs from JAX's persistent compilation cache (`--compile-cache`, a second",
         "run). preset changes: the fields `--set` changed ('-': the preset as it is). Returns:",
         "mean first-episode return of 128 envs (stochastic policy, as Brax's default eval)",
@@ -919,7 +970,7 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
                             if needed > 1 else ""))
         if r.get("ours_first_over_brax_first") is not None and not tiny:
             notes.append(f"start->1st iteration ours/Brax {r['ours_first_over_brax_first']:.2f}"
-                         " against the target 0.5")
+                         " against the target 0.5" + _start_spread(r))
         if r.get("errors"):
             notes.append("errors: " + "; ".join(r["errors"]))
         if r.get("partial_rerun"):
@@ -941,6 +992,17 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
     old = path.read_text() if path.exists() else ""
     kept = old[old.index("\n## ") + 1:] if "\n## " in old else ""
     path.write_text("\n".join(lines) + "\n" + ("\n" + kept if kept else ""))
+
+
+def _start_spread(row: dict[str, Any]) -> str:
+    """' (medians of N fresh processes: ours a-b s, Brax c-d s)' where --start-repeats ran."""
+    runs = {k: [v["first_iter_s"] for v in row.get(f"{k}_start_runs") or []]
+            for k in ("ours", "brax")}
+    if max(len(v) for v in runs.values()) < 2:
+        return ""
+    spread = ", ".join(f"{name} {min(v):.1f}-{max(v):.1f} s ({len(v)})"
+                       for name, v in (("ours", runs["ours"]), ("Brax", runs["brax"])) if v)
+    return f" (medians over fresh processes: {spread})"
 
 
 def _changes(row: dict[str, Any]) -> str:
@@ -1046,6 +1108,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="write OUT's files from this run's rows alone")
     parser.add_argument("--budget-s", type=float, default=None,
                         help="deadline for the whole run (default 540 s; --tiny 1500 s)")
+    parser.add_argument("--start-repeats", type=int, default=1, metavar="N",
+                        help="time the start to the first iteration in N fresh processes of "
+                             "each trainer (the row's own and N-1 start-only ones, the order "
+                             "alternating) and report the medians (default 1)")
     parser.add_argument("--out", default=str(ROOT / "benchmarks"))
     parser.add_argument("--compile-cache", type=Path,
                         default=(Path(os.environ["JAX_COMPILATION_CACHE_DIR"]) if
@@ -1067,6 +1133,8 @@ def main(argv: list[str] | None = None) -> int:
         return run_worker(args)
     if args.budget_s is None:
         args.budget_s = 1500.0 if args.tiny else 540.0
+    if args.start_repeats < 1:
+        parser.error(f"--start-repeats: expected a count of at least 1, got {args.start_repeats}")
     try:
         rows = selected_rows(args)
     except ValueError as error:

@@ -14,7 +14,8 @@
 # Jobs (each writes out/<job>.log and its own files under out/):
 #   t1         reproduce_paper.py --experiment table1 --reset rollout --fresh  (T1_TASKS, T1_ARGS)
 #   precision  check_solver_precision.py on halfcheetah and hopper
-#   bench      benchmark.py --gpu --no-merge (BENCH_ROWS, BENCH_BUDGET seconds, BENCH_ARGS)
+#   bench      benchmark.py --gpu --no-merge (BENCH_ROWS, BENCH_BUDGET seconds, BENCH_ARGS;
+#              e.g. BENCH_ARGS="--start-repeats 3" for the start's median over fresh processes)
 #   cache      benchmark.py twice with one --compile-cache: a cold and a warm start (BENCH_ROWS)
 #   startpair  ppo-jax-train on ant/generalized, 2 iterations, cold and warm compile cache
 #   solver     bench_solver_loop.py (SOLVER_ARGS)

@@ -298,6 +298,40 @@ def test_benchmark_a_row_with_the_while_solver_loop_is_a_row_of_its_own(tmp_path
         "ant/generalized/4096/while": "while", "ant/mjx/4096": ppo_jax.PPOConfig.solver_loop}
 
 
+def test_benchmark_start_repeats_alternate_and_report_medians(tmp_path, monkeypatch):
+    # --start-repeats 3: the row's own pair, then start-only pairs with the order turned
+    # round every other round; the table's start is the median, each process is kept.
+    benchmark = _script("benchmark")
+    order, starts = [], {"ours": iter([30.0, 20.0, 22.0]), "brax": iter([40.0, 44.0, 60.0])}
+
+    def fake_run(cmd, env, **kwargs):
+        kind = cmd[cmd.index("--worker") + 1]
+        row = json.loads(cmd[cmd.index("--row") + 1])
+        order.append((kind, row["start_only"]))
+        result = {"errors": [], f"{kind}_first_iter_s": next(starts[kind]),
+                  f"{kind}_compile_s": 10.0}
+        Path(cmd[cmd.index("--result") + 1]).write_text(json.dumps(result))
+        return subprocess.CompletedProcess(cmd, 0, stdout="")
+
+    monkeypatch.setattr(benchmark.subprocess, "run", fake_run)
+    monkeypatch.setattr(benchmark, "default_backend", lambda: "gpu")
+    out = tmp_path / "out"
+    assert benchmark.main(["--rows", "ant/mjx", "--start-repeats", "3", "--out", str(out),
+                           "--no-merge"]) == 0
+    assert order == [("ours", False), ("brax", False), ("brax", True), ("ours", True),
+                     ("ours", True), ("brax", True)]
+    row = json.loads((out / "results.json").read_text())[0]
+    assert [r["first_iter_s"] for r in row["ours_start_runs"]] == [30.0, 20.0, 22.0]
+    assert (row["ours_first_iter_s"], row["brax_first_iter_s"]) == (22.0, 44.0)
+    assert row["ours_first_over_brax_first"] == 0.5
+    text = (out / "RESULTS.md").read_text()
+    assert ("start->1st iteration ours/Brax 0.50 against the target 0.5 (medians over fresh "
+            "processes: ours 20.0-30.0 s (3), Brax 40.0-60.0 s (3))") in text
+    with pytest.raises(SystemExit) as exit_info:
+        benchmark.main(["--rows", "ant/mjx", "--start-repeats", "0"])
+    assert exit_info.value.code == 2
+
+
 def test_benchmark_gpu_names_why_jax_has_no_backend(monkeypatch, capsys):
     # An XLA flag that XLA does not know stops JAX from starting; the error says so.
     benchmark = _script("benchmark")
