@@ -995,7 +995,8 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
 
 
 def _start_spread(row: dict[str, Any]) -> str:
-    """' (medians of N fresh processes: ours a-b s, Brax c-d s)' where --start-repeats ran."""
+    """Where --start-repeats ran: ' (medians over fresh processes: ours a-b s (n), Brax c-d
+    s (n))', the range and count of each trainer's starts."""
     runs = {k: [v["first_iter_s"] for v in row.get(f"{k}_start_runs") or []]
             for k in ("ours", "brax")}
     if max(len(v) for v in runs.values()) < 2:
