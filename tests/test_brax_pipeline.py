@@ -42,10 +42,14 @@ def test_our_solver_loops_follow_brax_own_step(name, loop):
     assert env._pipeline is PIPELINES[loop]
     # The solver has work to do: contacts push back on some step of the rollout.
     assert np.abs(np.asarray(brax_run[2])).max() > 1e-3
+    # The parallel line search rounds the solver's forces a little differently from Brax's
+    # scan, by how much depends on the CPU: halfcheetah's forces needed rtol 1.2e-5 (1.6e-3 on
+    # a force of 145) on 2 cores of an AMD EPYC with avx2 (2026-12-21), where q, qd and obs
+    # needed under 1e-6. The forces get rtol 1e-4; what they move stays at 1e-5.
     names = ("q", "qd", "qf_constraint", "obs", "reward")
     for theirs, mine, what in zip(brax_run, ours, names, strict=True):
-        np.testing.assert_allclose(np.asarray(mine), np.asarray(theirs), rtol=1e-5, atol=1e-5,
-                                   err_msg=what)
+        np.testing.assert_allclose(np.asarray(mine), np.asarray(theirs), atol=1e-5,
+                                   rtol=1e-4 if what == "qf_constraint" else 1e-5, err_msg=what)
 
 
 @pytest.mark.parametrize("maxls", [0, 1, 15, 50])
