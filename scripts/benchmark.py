@@ -681,24 +681,20 @@ def repeat_starts(row: Row, data: dict[str, Any], repeats: int, deadline: float,
         return {f: got[f"{kind}_{f}"] for f in fields[kind] if got.get(f"{kind}_{f}") is not None}
 
     runs = {k: [r] if (r := start(k, data)) else [] for k in kinds}
-    probe = dataclasses.replace(row, start_only=True, evaluate=False, reset_variants=False,
-                                sgd_breakdown=False)
+    probe = dataclasses.replace(row, start_only=True, evaluate=False)  # Brax's worker evaluates
     errors: list[str] = []
-    for i in range(1, repeats):
-        for kind in (kinds[::-1] if i % 2 else kinds):
-            left = deadline - _now()
-            if left < 30:
-                errors.append(f"start repeats: out of time budget in round {i + 1} of {repeats}")
-                break
-            budget = row.ours_budget_s if kind == "ours" else row.brax_budget_s
-            extra = {"iterations": 2} if kind == "brax" else {}
-            got = _spawn(kind, probe, out_dir, min(budget, left - 5), log, cache=cache, **extra)
-            errors += [f"start repeat {i}: {e}" for e in got.get("errors", [])]
-            if r := start(kind, got):
-                runs[kind].append(r)
-        else:
-            continue
-        break
+    order = [(i, kind) for i in range(1, repeats) for kind in (kinds[::-1] if i % 2 else kinds)]
+    for i, kind in order:
+        left = deadline - _now()
+        if left < 30:
+            errors.append(f"start repeats: out of time budget in round {i + 1} of {repeats}")
+            break
+        budget = row.ours_budget_s if kind == "ours" else row.brax_budget_s
+        extra = {"iterations": 2} if kind == "brax" else {}
+        got = _spawn(kind, probe, out_dir, min(budget, left - 5), log, cache=cache, **extra)
+        errors += [f"start repeat {i}: {e}" for e in got.get("errors", [])]
+        if r := start(kind, got):
+            runs[kind].append(r)
     for kind, values in runs.items():
         data[f"{kind}_start_runs"] = values
         if values:
