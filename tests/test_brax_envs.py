@@ -73,3 +73,41 @@ def test_brax_env_steps_through_the_wrappers(name, backend):
     np.testing.assert_array_equal(final_obs[~ended], obs[~ended])
     # ... and where it ended, the observation is the fresh start, not the final one.
     assert not np.allclose(final_obs[ended], obs[ended])
+
+
+@functools.cache
+def _fields_rollout(name: str, backend: str, reset: str, fields: str):
+    env = environments.make_env(f"brax/{name}", backend=backend, episode_length=LIMIT,
+                                reset=reset, reset_fields=fields)
+
+    @jax.jit
+    def run(key):
+        reset_key, act_key = jax.random.split(key)
+        state = jax.vmap(env.reset)(jax.random.split(reset_key, SLOTS))
+
+        def one(state, step_key):
+            state = jax.vmap(env.step)(state, environments.random_actions(env, step_key, SLOTS))
+            return state, (state.obs, state.reward, state.done, state.info["final_obs"])
+
+        return jax.lax.scan(one, state, jax.random.split(act_key, STEPS))[1]
+
+    return env, run(jax.random.key(3))
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning", "ignore::DeprecationWarning")  # Brax's
+@pytest.mark.parametrize("reset", ["random", "cached"])
+@pytest.mark.parametrize("name, backend", [
+    ("inverted_pendulum", "generalized"), ("inverted_pendulum", "mjx"),
+    pytest.param("hopper", "mjx", marks=pytest.mark.slow)])
+def test_needed_reset_fields_step_as_all(name, backend, reset):
+    """Restarting only the physics fields later steps read gives the observations, rewards
+    and dones of restarting them all, across two episode ends under random actions."""
+    env, needed = _fields_rollout(name, backend, reset, "needed")
+    _, every = _fields_rollout(name, backend, reset, "all")
+    assert np.sum(np.asarray(needed[2])) == 2 * SLOTS  # both slots end two episodes
+    for a, b in zip(needed, every, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+    mask = env.restart_mask()
+    assert len(mask) == len(jax.tree.leaves(env.reset(jax.random.key(0)).pipeline_state))
+    if backend == "mjx":  # MJX recomputes most of its Data every step
+        assert 0 < sum(mask) < len(mask) / 2

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from brax.envs.base import Env, State
+from ppo_jax.envs.base import PureJaxEnv
 
 from ppo_jax import environments
 from ppo_jax import envs as own_envs
@@ -277,3 +278,73 @@ def test_random_rollout_steps_with_one_key_per_step():
         state = jax.vmap(env.step)(state, environments.random_actions(env, step_key, 3))
     np.testing.assert_allclose(np.asarray(state.obs), np.asarray(last.obs), rtol=1e-6)
     assert len({float(r) for r in np.asarray(reward[:, 0])}) == 4  # the actions vary per step
+
+
+class _Fields(PureJaxEnv):
+    """A physics state with a field of every kind `needed_pipeline_leaves` tells apart.
+
+    `pos` is observed; `vel` is read only to move `pos`; `scratch` is overwritten before it
+    is read; `hidden` feeds only itself and is never observed. Reset draws `pos`.
+    """
+
+    obs_dim = 2
+    default_episode_length = 2
+
+    def reset(self, rng):
+        physics = {"pos": jax.random.normal(rng, (2,)), "vel": jnp.ones(2),
+                   "scratch": jnp.zeros(3), "hidden": jnp.zeros(())}
+        zero = jnp.zeros((), jnp.float32)
+        return State(pipeline_state=physics, obs=physics["pos"], reward=zero, done=zero)
+
+    def step(self, state, action):
+        p = state.pipeline_state
+        scratch = jnp.full(3, jnp.sum(action))
+        vel = p["vel"] + action[0] + scratch[0]
+        pos = p["pos"] + vel
+        physics = {"pos": pos, "vel": vel, "scratch": scratch, "hidden": p["hidden"] + 1.0}
+        return state.replace(pipeline_state=physics, obs=pos, reward=jnp.sum(pos))
+
+
+def test_needed_pipeline_leaves_follow_what_the_step_reads():
+    env = _Fields()
+    state = env.reset(jax.random.key(0))
+    mask = environments.needed_pipeline_leaves(env.step, state, jnp.zeros(1))
+    # Leaves in key order: hidden, pos, scratch, vel.
+    assert mask == (False, True, False, True)
+
+
+@pytest.mark.parametrize("reset", ["random", "rollout", "cached"])
+def test_needed_reset_fields_restart_what_later_steps_read(reset):
+    """Both `reset_fields` give the same observations, rewards and dones across episode
+    ends; "needed" leaves the unread fields as the ended episode left them."""
+    runs = {}
+    for fields in ("needed", "all"):
+        env = environments.AutoReset(environments.EpisodeLimit(_Fields(), 2), reset, fields)
+        state = jax.jit(env.reset)(jax.random.key(1))
+        start = state.pipeline_state
+        step = jax.jit(env.step)
+        seen = []
+        for t in range(5):  # episode ends after steps 2 and 4
+            state = step(state, jnp.full((1,), 0.1 * t))
+            seen.append((state.obs, state.reward, state.done, state.info["final_obs"]))
+            if t == 1:
+                after_end = state.pipeline_state
+        runs[fields] = seen
+        if reset != "random":  # the start it restarts from is the first one
+            np.testing.assert_array_equal(after_end["pos"], start["pos"])
+        np.testing.assert_array_equal(after_end["vel"], start["vel"])
+        unread = after_end["hidden"], after_end["scratch"]
+        if fields == "all":
+            np.testing.assert_array_equal(unread[0], start["hidden"])
+            np.testing.assert_array_equal(unread[1], start["scratch"])
+        else:  # as the step wrote them: hidden counted 2 steps, scratch holds the action sum
+            assert float(unread[0]) == 2.0
+            np.testing.assert_allclose(unread[1], np.full(3, 0.1), rtol=1e-6)
+    for needed, every in zip(runs["needed"], runs["all"], strict=True):
+        for a, b in zip(needed, every, strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_unknown_reset_fields():
+    with pytest.raises(ValueError, match="reset_fields: got 'some'; choose one of: needed"):
+        environments.make_env("pendulum", reset_fields="some")

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 
 OBJECTIVES = ("pg", "cpi", "clip", "kl", "clip_kl")
 RESETS = ("random", "rollout", "cached")
+RESET_FIELDS = ("needed", "all")
 ACTIVATIONS = ("tanh", "relu", "elu", "silu", "swish")
 BACKENDS = ("generalized", "mjx", "positional", "spring")
 SOLVER_LOOPS = ("while", "scan", "parallel")
@@ -71,6 +72,11 @@ class PPOConfig:
                               "'while' with each line search's trials computed at once. The "
                               "same iterates (for 'parallel', up to rounding); the last two "
                               "are not differentiable through the physics")
+    reset_fields: str = _field("needed", "which physics fields an auto-reset restarts: "
+                               "'needed' only those later steps read (found by dead-code "
+                               "elimination on the env step; the same observations, rewards "
+                               "and dones, fewer selects per step), 'all' every field of the "
+                               "pipeline state")
     nan_termination: bool = _field(True, "end an episode whose physics turns non-finite as "
                                    "terminated (counted in the metrics) instead of poisoning "
                                    "the batch")
@@ -245,7 +251,8 @@ def validate(config: PPOConfig) -> None:
     c = config
     _check(c.objective in OBJECTIVES, "objective",
            f"unknown objective {c.objective!r}; choose one of: {', '.join(OBJECTIVES)}")
-    for name, choices in (("reset", RESETS), ("solver_loop", SOLVER_LOOPS),
+    for name, choices in (("reset", RESETS), ("reset_fields", RESET_FIELDS),
+                          ("solver_loop", SOLVER_LOOPS),
                           ("activation", ACTIVATIONS),
                           ("policy_std", POLICY_STDS), ("kernel_init", KERNEL_INITS),
                           ("entropy_estimate", ENTROPY_ESTIMATES),

@@ -13,7 +13,10 @@ Names: our own envs (`pendulum`, `cartpole`, ...; see `ppo_jax.envs`) and Brax's
 - `AutoReset`: restarts finished episodes from a fresh random start (`"random"`), from a
   start redrawn once per rollout (`"rollout"`) or from the env slot's first state
   (`"cached"`), and keeps the true final observation in
-  `info["final_obs"]` so GAE bootstraps from it, never from the reset observation;
+  `info["final_obs"]` so GAE bootstraps from it, never from the reset observation. With
+  `reset_fields="needed"` (the default) it restarts only the physics fields that later steps
+  read (`needed_pipeline_leaves`), so the rest of `pipeline_state` keeps the ended episode's
+  values until the next step recomputes them;
 - `EpisodeStats`: accumulates the return and length of the running episode and reports them
   in `info` on the step where it ends.
 
@@ -24,6 +27,7 @@ ends were time limits; termination is `done * (1 - truncation)`.
 from __future__ import annotations
 
 import urllib.parse
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -32,7 +36,7 @@ from brax.envs.base import Env, State, Wrapper
 
 from ppo_jax import brax_pipeline
 from ppo_jax import envs as own_envs
-from ppo_jax.config import BACKENDS, PPOConfig
+from ppo_jax.config import BACKENDS, RESET_FIELDS, PPOConfig
 
 BRAX_PREFIX = "brax/"
 BRAX_DEFAULT_EPISODE_LENGTH = 1000
@@ -167,14 +171,15 @@ def random_rollout(env: Env, state: State, key: jax.Array, steps: int,
 
 def make_env(name: str, *, backend: str | None = None, episode_length: int | None = None,
              reset: str = "random", nan_termination: bool = True,
-             solver_loop: str = PPOConfig.solver_loop) -> Env:
+             solver_loop: str = PPOConfig.solver_loop,
+             reset_fields: str = PPOConfig.reset_fields) -> Env:
     """The env `name` inside our wrapper stack (see the module docstring)."""
     env = make_base_env(name, backend, solver_loop)
     length = episode_length or default_episode_length(env)
     if nan_termination:
         env = NanGuard(env)
     env = EpisodeLimit(env, length)
-    env = AutoReset(env, reset)
+    env = AutoReset(env, reset, reset_fields)
     return EpisodeStats(env)
 
 
@@ -186,7 +191,7 @@ def make_base_env_from_config(config: Any) -> Env:
 def make_env_from_config(config: Any, **overrides: Any) -> Env:
     kwargs = dict(backend=config.backend, episode_length=config.episode_length,
                   reset=config.reset, nan_termination=config.nan_termination,
-                  solver_loop=config.solver_loop)
+                  solver_loop=config.solver_loop, reset_fields=config.reset_fields)
     kwargs.update(overrides)
     return make_env(config.env, **kwargs)
 
@@ -243,6 +248,46 @@ class EpisodeLimit(Wrapper):
                              done=jnp.maximum(terminated, truncated), info=info)
 
 
+def needed_pipeline_leaves(step: Callable[[State, jax.Array], State], state: Any,
+                           action: Any) -> tuple[bool, ...]:
+    """Which leaves of `state.pipeline_state` (in `jax.tree.leaves` order) `step` can read.
+
+    A leaf is needed when the step's observation, reward, done or info depend on it, or its
+    needed physics fields do (a fixed point: a field read only to compute another needed
+    field is needed too). The rest (for MJX: contacts, constraint Jacobians, the mass
+    matrix and other quantities the step recomputes from the positions and velocities) are
+    overwritten before they are read, so an auto-reset need not restart them. Found by
+    dead-code elimination on the step's jaxpr, traced once on the shapes of `state` and
+    `action` (arrays or `jax.ShapeDtypeStruct`s). Rules that cannot see inside a primitive
+    keep its inputs, which only ever adds leaves. Every leaf is needed where JAX offers no
+    dead-code pass or the step changes the pipeline state's structure.
+    """
+    try:
+        from jax._src.interpreters.partial_eval import dce_jaxpr  # no public equivalent
+    except ImportError:
+        dce_jaxpr = None
+    leaves, treedef = jax.tree.flatten(state.pipeline_state)
+    if dce_jaxpr is None:
+        return (True,) * len(leaves)
+
+    def split_step(physics, rest, action):
+        out = step(rest.replace(pipeline_state=jax.tree.unflatten(treedef, physics)), action)
+        return jax.tree.leaves(out.pipeline_state), out.replace(pipeline_state=None)
+
+    rest = state.replace(pipeline_state=None)
+    closed, out_shapes = jax.make_jaxpr(split_step, return_shape=True)(leaves, rest, action)
+    if len(out_shapes[0]) != len(leaves):
+        return (True,) * len(leaves)
+    others = [True] * len(jax.tree.leaves(out_shapes[1]))
+    needed = [False] * len(leaves)
+    while True:
+        _, used = dce_jaxpr(closed.jaxpr, needed + others)
+        grown = [a or b for a, b in zip(needed, used[:len(leaves)], strict=True)]
+        if grown == needed:
+            return tuple(needed)
+        needed = grown
+
+
 class AutoReset(Wrapper):
     """Restarts finished episodes; keeps the true final observation in `info["final_obs"]`.
 
@@ -255,15 +300,51 @@ class AutoReset(Wrapper):
         and a fresh start for every episode unless a slot ends two episodes in one rollout.
       "cached": each env slot restarts from its own first state forever (Brax's behaviour):
         no reset cost, but the same start replayed.
+
+    Fields (`reset_fields`):
+      "needed": only the leaves of `pipeline_state` that later steps read
+        (`needed_pipeline_leaves`) are restarted and stored; on the step that ends an
+        episode the others keep the ended episode's values, which the next step overwrites
+        before reading (observations, rewards and dones are those of "all"). For MJX Ant 10
+        of the 104 leaves: fewer selects per step and smaller stored starts.
+      "all": every leaf, so `pipeline_state` after a reset is the start state itself.
     """
 
     MODES = ("random", "rollout", "cached")
 
-    def __init__(self, env: Env, mode: str = "random"):
+    def __init__(self, env: Env, mode: str = "random", fields: str = "needed"):
         super().__init__(env)
         if mode not in self.MODES:
             raise ValueError(f"reset: got {mode!r}; choose one of: {', '.join(self.MODES)}")
+        if fields not in RESET_FIELDS:
+            raise ValueError(f"reset_fields: got {fields!r}; choose one of: "
+                             f"{', '.join(RESET_FIELDS)}")
         self.mode = mode
+        self.fields = fields
+        self._masks: dict[Any, tuple[bool, ...]] = {}
+
+    def _mask(self, inner: State) -> tuple[bool, ...]:
+        """Which pipeline leaves a reset restarts, for the inner state's shapes (cached)."""
+        shapes = jax.eval_shape(lambda state: state, inner)
+        leaves, treedef = jax.tree.flatten(shapes)
+        signature = (treedef, tuple((x.shape, x.dtype) for x in leaves))
+        if signature not in self._masks:
+            if self.fields == "all":
+                mask = (True,) * len(jax.tree.leaves(inner.pipeline_state))
+            else:
+                action = jax.ShapeDtypeStruct((self.env.action_size,), jnp.float32)
+                mask = needed_pipeline_leaves(self.env.step, shapes, action)
+            self._masks[signature] = mask
+        return self._masks[signature]
+
+    def restart_mask(self) -> tuple[bool, ...]:
+        """Which leaves of `pipeline_state` (in `jax.tree.leaves` order) a reset restarts."""
+        return self._mask(jax.eval_shape(self.env.reset, jax.random.PRNGKey(0)))
+
+    def _start(self, inner: State) -> tuple[jax.Array, ...]:
+        """The restarted leaves of the state's pipeline state, as stored in `info`."""
+        leaves = jax.tree.leaves(inner.pipeline_state)
+        return tuple(x for x, keep in zip(leaves, self._mask(inner), strict=True) if keep)
 
     def reset(self, rng: jax.Array) -> State:
         key, reset_key = jax.random.split(rng)
@@ -272,7 +353,7 @@ class AutoReset(Wrapper):
         if self.mode != "cached":
             info["reset_key"] = reset_key
         if self.mode != "random":
-            info["first_pipeline_state"] = state.pipeline_state
+            info["first_pipeline_state"] = self._start(state)
             info["first_obs"] = state.obs
         return state.replace(info=info)
 
@@ -283,27 +364,34 @@ class AutoReset(Wrapper):
         next_key, key = jax.random.split(state.info["reset_key"])
         fresh = self.env.reset(key)
         return state.replace(info={**state.info, "reset_key": next_key,
-                                   "first_pipeline_state": fresh.pipeline_state,
+                                   "first_pipeline_state": self._start(fresh),
                                    "first_obs": fresh.obs})
 
     def step(self, state: State, action: jax.Array) -> State:
         own_keys = ("final_obs", "reset_key", "first_pipeline_state", "first_obs")
         own = {key: state.info[key] for key in own_keys if key in state.info}
-        inner_info = {k: v for k, v in state.info.items() if k not in own_keys}
-        stepped = self.env.step(state.replace(info=inner_info), action)
+        inner = state.replace(info={k: v for k, v in state.info.items() if k not in own_keys})
+        stepped = self.env.step(inner, action)
         if self.mode == "random":
             next_key, key = jax.random.split(own["reset_key"])
             fresh = self.env.reset(key)
-            start_pipeline_state, start_obs = fresh.pipeline_state, fresh.obs
+            starts, start_obs = iter(self._start(fresh)), fresh.obs
             own["reset_key"] = next_key
         else:
-            start_pipeline_state, start_obs = own["first_pipeline_state"], own["first_obs"]
+            starts, start_obs = iter(own["first_pipeline_state"]), own["first_obs"]
         done = stepped.done > 0
-        pipeline_state = jax.tree.map(lambda a, b: jnp.where(done, a, b),
-                                      start_pipeline_state, stepped.pipeline_state)
+        leaves, treedef = jax.tree.flatten(stepped.pipeline_state)
+        mask = self._mask(inner)
+        if self.mode != "random" and len(own["first_pipeline_state"]) != sum(mask):
+            raise ValueError(f"AutoReset: the stored start holds "
+                             f"{len(own['first_pipeline_state'])} physics fields but this "
+                             f"step restarts {sum(mask)}: the state was not made by this "
+                             "env's reset")
+        leaves = [jnp.where(done, next(starts), x) if keep else x
+                  for x, keep in zip(leaves, mask, strict=True)]
         info = {**stepped.info, **own, "final_obs": stepped.obs,
                 "steps": jnp.where(done, 0, stepped.info["steps"])}
-        return stepped.replace(pipeline_state=pipeline_state,
+        return stepped.replace(pipeline_state=jax.tree.unflatten(treedef, leaves),
                                obs=jnp.where(done, start_obs, stepped.obs), info=info)
 
 

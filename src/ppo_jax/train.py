@@ -527,7 +527,7 @@ def make_train(config: PPOConfig) -> Any:
 # groups of `make_grouped_train` must agree on them (they may differ in the rest, e.g. the
 # objective, epochs and minibatches of the SGD phase).
 ROLLOUT_FIELDS = ("env", "backend", "solver_loop", "episode_length", "reset",
-                  "nan_termination", "num_envs", "unroll_length", "total_steps",
+                  "reset_fields", "nan_termination", "num_envs", "unroll_length", "total_steps",
                   "normalize_observations", "obs_clip", "normalize_rewards", "reward_clip",
                   "squash", "policy_hidden", "value_hidden", "activation", "policy_std",
                   "min_std", "init_log_std", "kernel_init", "flat_optimizer")
