@@ -427,8 +427,11 @@ def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) ->
             collect = jax.jit(functools.partial(train.collect_fn, config=config, env=env,
                                                 networks=make_networks(config, env.action_size)))
             rollout_s, rollout_compile_s = _time_alone(row, collect, state)
-            rec.set(rollout_s_per_iter=rollout_s, rollout_compile_s=rollout_compile_s)
-            _log(f"ours {row.name}: acting half alone {rollout_s * 1e3:.1f} ms per iteration")
+            mask = env.restart_mask()
+            rec.set(rollout_s_per_iter=rollout_s, rollout_compile_s=rollout_compile_s,
+                    restarted_fields=f"{sum(mask)} of {len(mask)}")
+            _log(f"ours {row.name}: acting half alone {rollout_s * 1e3:.1f} ms per iteration "
+                 f"(a reset restarts {sum(mask)} of {len(mask)} physics fields)")
         except Exception as exc:  # noqa: BLE001
             rec.error("rollout breakdown", exc)
 
