@@ -303,10 +303,10 @@ class AutoReset(Wrapper):
 
     Fields (`reset_fields`):
       "needed": only the leaves of `pipeline_state` that later steps read
-        (`needed_pipeline_leaves`) are restarted and stored; on the step that ends an
-        episode the others keep the ended episode's values, which the next step overwrites
-        before reading (observations, rewards and dones are those of "all"). For MJX Ant 10
-        of the 104 leaves: fewer selects per step and smaller stored starts.
+        (`needed_pipeline_leaves`, traced once per env when its step is first traced) are
+        restarted; on the step that ends an episode the others keep the ended episode's
+        values, which the next step overwrites before reading (observations, rewards and
+        dones are those of "all"). For MJX Ant 10 of the 104 leaves: fewer selects a step.
       "all": every leaf, so `pipeline_state` after a reset is the start state itself.
     """
 
@@ -341,11 +341,6 @@ class AutoReset(Wrapper):
         """Which leaves of `pipeline_state` (in `jax.tree.leaves` order) a reset restarts."""
         return self._mask(jax.eval_shape(self.env.reset, jax.random.PRNGKey(0)))
 
-    def _start(self, inner: State) -> tuple[jax.Array, ...]:
-        """The restarted leaves of the state's pipeline state, as stored in `info`."""
-        leaves = jax.tree.leaves(inner.pipeline_state)
-        return tuple(x for x, keep in zip(leaves, self._mask(inner), strict=True) if keep)
-
     def reset(self, rng: jax.Array) -> State:
         key, reset_key = jax.random.split(rng)
         state = self.env.reset(key)
@@ -353,7 +348,7 @@ class AutoReset(Wrapper):
         if self.mode != "cached":
             info["reset_key"] = reset_key
         if self.mode != "random":
-            info["first_pipeline_state"] = self._start(state)
+            info["first_pipeline_state"] = state.pipeline_state
             info["first_obs"] = state.obs
         return state.replace(info=info)
 
@@ -364,7 +359,7 @@ class AutoReset(Wrapper):
         next_key, key = jax.random.split(state.info["reset_key"])
         fresh = self.env.reset(key)
         return state.replace(info={**state.info, "reset_key": next_key,
-                                   "first_pipeline_state": self._start(fresh),
+                                   "first_pipeline_state": fresh.pipeline_state,
                                    "first_obs": fresh.obs})
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -375,20 +370,14 @@ class AutoReset(Wrapper):
         if self.mode == "random":
             next_key, key = jax.random.split(own["reset_key"])
             fresh = self.env.reset(key)
-            starts, start_obs = iter(self._start(fresh)), fresh.obs
+            start_pipeline_state, start_obs = fresh.pipeline_state, fresh.obs
             own["reset_key"] = next_key
         else:
-            starts, start_obs = iter(own["first_pipeline_state"]), own["first_obs"]
+            start_pipeline_state, start_obs = own["first_pipeline_state"], own["first_obs"]
         done = stepped.done > 0
         leaves, treedef = jax.tree.flatten(stepped.pipeline_state)
-        mask = self._mask(inner)
-        if self.mode != "random" and len(own["first_pipeline_state"]) != sum(mask):
-            raise ValueError(f"AutoReset: the stored start holds "
-                             f"{len(own['first_pipeline_state'])} physics fields but this "
-                             f"step restarts {sum(mask)}: the state was not made by this "
-                             "env's reset")
-        leaves = [jnp.where(done, next(starts), x) if keep else x
-                  for x, keep in zip(leaves, mask, strict=True)]
+        leaves = [jnp.where(done, start, x) if keep else x for x, start, keep in zip(
+            leaves, jax.tree.leaves(start_pipeline_state), self._mask(inner), strict=True)]
         info = {**stepped.info, **own, "final_obs": stepped.obs,
                 "steps": jnp.where(done, 0, stepped.info["steps"])}
         return stepped.replace(pipeline_state=jax.tree.unflatten(treedef, leaves),
