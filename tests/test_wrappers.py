@@ -348,3 +348,20 @@ def test_needed_reset_fields_restart_what_later_steps_read(reset):
 def test_unknown_reset_fields():
     with pytest.raises(ValueError, match="reset_fields: got 'some'; choose one of: needed"):
         environments.make_env("pendulum", reset_fields="some")
+
+
+def test_a_resume_may_change_reset_fields():
+    # The stored starts hold every field either way, so the train state's layout is the same.
+    from ppo_jax import make_config, runner
+
+    config = make_config(env="pendulum", reset="cached")
+    assert runner.config_differences(config, config.replace(reset_fields="all")) == []
+    assert runner.config_differences(config, config.replace(reset="random")) == [
+        "reset ('cached' in the run, 'random' now)"]
+    saved = jax.eval_shape(lambda: environments.make_env("brax/inverted_pendulum",
+                                                         reset="cached").reset(
+        jax.random.PRNGKey(0)))
+    given = jax.eval_shape(lambda: environments.make_env(
+        "brax/inverted_pendulum", reset="cached", reset_fields="all").reset(
+        jax.random.PRNGKey(0)))
+    assert jax.tree.structure(saved) == jax.tree.structure(given)
