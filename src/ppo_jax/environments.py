@@ -305,7 +305,7 @@ class AutoReset(Wrapper):
       "needed": only the leaves of `pipeline_state` that later steps read
         (`needed_pipeline_leaves`, traced once per env when its step is first traced) are
         restarted; on the step that ends an episode the others keep the ended episode's
-        values, which the next step overwrites before reading (observations, rewards and
+        values, which the next step recomputes without reading (observations, rewards and
         dones are those of "all"). For MJX Ant 10 of the 104 leaves: fewer selects a step.
       "all": every leaf, so `pipeline_state` after a reset is the start state itself.
     """
