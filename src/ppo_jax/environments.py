@@ -322,6 +322,10 @@ class AutoReset(Wrapper):
         self.mode = mode
         self.fields = fields
         self._masks: dict[Any, tuple[bool, ...]] = {}
+        # The inner step under its own `jit`: the dead-code pass then finds its trace in
+        # JAX's cache (the step was traced for the same shapes just before) instead of
+        # tracing it again; XLA inlines the call.
+        self._step = jax.jit(env.step)
 
     def _mask(self, inner: State) -> tuple[bool, ...]:
         """Which pipeline leaves a reset restarts, for the inner state's shapes (cached)."""
@@ -333,7 +337,7 @@ class AutoReset(Wrapper):
                 mask = (True,) * len(jax.tree.leaves(inner.pipeline_state))
             else:
                 action = jax.ShapeDtypeStruct((self.env.action_size,), jnp.float32)
-                mask = needed_pipeline_leaves(self.env.step, shapes, action)
+                mask = needed_pipeline_leaves(self._step, shapes, action)
             self._masks[signature] = mask
         return self._masks[signature]
 
@@ -366,7 +370,7 @@ class AutoReset(Wrapper):
         own_keys = ("final_obs", "reset_key", "first_pipeline_state", "first_obs")
         own = {key: state.info[key] for key in own_keys if key in state.info}
         inner = state.replace(info={k: v for k, v in state.info.items() if k not in own_keys})
-        stepped = self.env.step(inner, action)
+        stepped = self._step(inner, action)
         if self.mode == "random":
             next_key, key = jax.random.split(own["reset_key"])
             fresh = self.env.reset(key)
