@@ -329,16 +329,14 @@ class AutoReset(Wrapper):
 
     def _mask(self, inner: State) -> tuple[bool, ...]:
         """Which pipeline leaves a reset restarts, for the inner state's shapes (cached)."""
+        if self.fields == "all":
+            return (True,) * len(jax.tree.leaves(inner.pipeline_state))
         shapes = jax.eval_shape(lambda state: state, inner)
         leaves, treedef = jax.tree.flatten(shapes)
         signature = (treedef, tuple((x.shape, x.dtype) for x in leaves))
         if signature not in self._masks:
-            if self.fields == "all":
-                mask = (True,) * len(jax.tree.leaves(inner.pipeline_state))
-            else:
-                action = jax.ShapeDtypeStruct((self.env.action_size,), jnp.float32)
-                mask = needed_pipeline_leaves(self._step, shapes, action)
-            self._masks[signature] = mask
+            action = jax.ShapeDtypeStruct((self.env.action_size,), jnp.float32)
+            self._masks[signature] = needed_pipeline_leaves(self._step, shapes, action)
         return self._masks[signature]
 
     def restart_mask(self) -> tuple[bool, ...]:
