@@ -24,6 +24,9 @@
 #              (default --quick; AB_ARGS="" for none), once per variant of
 #              AB_SETS: variants split by ';', each a comma-separated list of FIELD=VALUE for
 #              --set (default "gae_unroll=1;gae_unroll=5;gae_unroll=5,sgd_unroll=4"): out/ab_<i>
+#   profile    profile_step.py --preset brax_ant once per variant of PROFILE_SETS (split by ';',
+#              each FIELD=VALUE,... for --set, optionally '|XLA_FLAGS' after it; default
+#              "backend=mjx;backend=generalized"): out/profile_<i> (summary only, no trace)
 #   xla        benchmark.py --no-brax on AB_ROWS (as ab) once per XLA_FLAGS value
 #              of AB_XLA, split by ';' ('-': none; default: none, no autotuning, no Triton
 #              GEMMs, command buffers for while loops and conditionals too): out/xla_<i>
@@ -88,6 +91,16 @@ mujoco.__version__)" >> out/job.log 2>&1
                     > "out/ab_$i.log" 2>&1
                 echo "ab_$i: $variant rc=$?" >> out/job.log; i=$((i + 1))
             done ;;
+        profile) i=0; IFS=';' read -ra variants <<< "${PROFILE_SETS:-backend=mjx;backend=generalized}"
+            for variant in "${variants[@]}"; do
+                sets=(); flags=(); IFS=',' read -ra fields <<< "${variant%%|*}"
+                for f in "${fields[@]}"; do sets+=(--set "$f"); done
+                [ "$variant" != "${variant#*|}" ] && flags=(--xla-flags "${variant#*|}")
+                $py scripts/profile_step.py --preset brax_ant "${sets[@]}" "${flags[@]}" \
+                    --out "out/profile_$i" > "out/profile_$i.log" 2>&1
+                echo "profile_$i: $variant rc=$?" >> out/job.log
+                rm -rf "out/profile_$i/trace"; i=$((i + 1))
+            done ;;
         xla) i=0; IFS=';' read -ra variants <<< "${AB_XLA:--;--xla_gpu_autotune_level=0;--xla_gpu_enable_triton_gemm=false;--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL}"
             for variant in "${variants[@]}"; do
                 [ "$variant" = "-" ] && variant=""
@@ -119,7 +132,7 @@ start)
     echo "# $(date -u +%F) JOBS='${JOBS:-t1}' T1_TASKS='${T1_TASKS:-}' BENCH_ROWS='${BENCH_ROWS:-}'" \
         > out/job.log
     export JOBS T1_TASKS T1_ARGS BENCH_ROWS BENCH_BUDGET BENCH_ARGS SOLVER_ARGS AB_SETS AB_XLA \
-        AB_ROWS AB_ARGS
+        AB_ROWS AB_ARGS PROFILE_SETS
     setsid nohup bash "$WORK/scripts/gpu_job.sh" run 0 < /dev/null > out/driver.log 2>&1 &
     wait_job; pack ;;
 poll) wait_job; pack ;;

@@ -238,7 +238,8 @@ class EpisodeLimit(Wrapper):
         # Every step starts not done. Brax's envs that never terminate (halfcheetah, reacher,
         # ...) return the incoming `done` unchanged, so the 1 of an episode end would
         # otherwise end every later step as well.
-        state = self.env.step(state.replace(done=jnp.zeros_like(state.done)), action)
+        with jax.named_scope("physics"):  # the env's own step (and NanGuard's checks)
+            state = self.env.step(state.replace(done=jnp.zeros_like(state.done)), action)
         steps = state.info["steps"] + 1
         terminated = _as_float(state.done)
         truncated = jnp.where(steps >= self.episode_length, 1.0 - terminated, 0.0)

@@ -106,11 +106,13 @@ def rollout(env: Env, env_state: State, act: Callable[[jax.Array, jax.Array], Po
 
     def one_step(carry, step_key):
         state = carry
-        out = act(state.obs[ours], step_key)
-        action = out.action
-        if passengers is not None:
-            action = jnp.concatenate([action, passengers[1](state.obs[rest])])
-        next_state = step(state, action)
+        with jax.named_scope("policy"):
+            out = act(state.obs[ours], step_key)
+            action = out.action
+            if passengers is not None:
+                action = jnp.concatenate([action, passengers[1](state.obs[rest])])
+        with jax.named_scope("env_step"):  # our wrappers around the "physics" scope
+            next_state = step(state, action)
         info = next_state.info
         truncation = info["truncation"][ours]
         termination = next_state.done[ours] * (1.0 - truncation)

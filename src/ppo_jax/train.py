@@ -210,15 +210,18 @@ def _sgd_step(params: Any, opt_state: optax.OptState, minibatch: losses.Minibatc
     def loss_fn(carried, *args):
         return losses.ppo_loss(unravel(carried), *args, networks=networks, config=config)
 
-    grads, metrics = jax.grad(loss_fn, has_aux=True)(params, minibatch, state.hyper,
-                                                     state.kl_beta)
-    grad_norm = optax.tree.norm(grads)
-    max_norm = state.hyper.max_grad_norm
-    clip_scale = jnp.where((max_norm > 0) & (grad_norm > max_norm),
-                           max_norm / jnp.maximum(grad_norm, 1e-12), 1.0)
-    grads = jax.tree.map(lambda g: g * clip_scale, grads)
-    updates, opt_state = _optimizer(config).update(grads, opt_state, params)
-    params = optax.apply_updates(params, jax.tree.map(lambda u: -learning_rate * u, updates))
+    with jax.named_scope("loss_grad"):
+        grads, metrics = jax.grad(loss_fn, has_aux=True)(params, minibatch, state.hyper,
+                                                         state.kl_beta)
+    with jax.named_scope("optimizer"):
+        grad_norm = optax.tree.norm(grads)
+        max_norm = state.hyper.max_grad_norm
+        clip_scale = jnp.where((max_norm > 0) & (grad_norm > max_norm),
+                               max_norm / jnp.maximum(grad_norm, 1e-12), 1.0)
+        grads = jax.tree.map(lambda g: g * clip_scale, grads)
+        updates, opt_state = _optimizer(config).update(grads, opt_state, params)
+        params = optax.apply_updates(params,
+                                     jax.tree.map(lambda u: -learning_rate * u, updates))
     metrics = {**metrics, "grad_norm": grad_norm}
     return params, opt_state, metrics
 
@@ -308,7 +311,9 @@ def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
         obs_stats = normalization.update(obs_stats, batch.obs)
     # The statistics the minibatches are normalised with (see `obs_stats_update`).
     seen = state.replace(obs_stats=obs_stats) if config.obs_stats_update == "before" else state
-    samples = sharding.constrain_batch(minibatch_samples(seen, batch, config, networks), mesh)
+    with jax.named_scope("gae_inputs"):
+        samples = sharding.constrain_batch(minibatch_samples(seen, batch, config, networks),
+                                           mesh)
     num_units = samples.values.shape[0]  # transitions, or whole segments
     learning_rate = _learning_rate(state, config)
     key, epochs_key = jax.random.split(state.key)
@@ -329,8 +334,9 @@ def ppo_update_fn(state: TrainState, batch: Transition, config: PPOConfig, *,
         return jax.lax.scan(minibatch_step, carry, minibatches,
                             unroll=min(config.sgd_unroll, config.num_minibatches))
 
-    (params, opt_state), sgd_metrics = jax.lax.scan(
-        epoch, (carried, state.opt_state), jax.random.split(epochs_key, config.num_epochs))
+    with jax.named_scope("sgd"):
+        (params, opt_state), sgd_metrics = jax.lax.scan(
+            epoch, (carried, state.opt_state), jax.random.split(epochs_key, config.num_epochs))
     params = unravel(params)
     metrics = jax.tree.map(jnp.mean, sgd_metrics)
     metrics["first_ratio"] = sgd_metrics["ratio_mean"][0, 0]
@@ -445,8 +451,12 @@ def update_step_fn(state: TrainState, config: PPOConfig, *, env: Env | None = No
     `learn_fn` (`ppo_update_fn` and the metrics)."""
     env = _env(config) if env is None else env
     networks = make_networks(config, env.action_size) if networks is None else networks
-    collected = collect_fn(state, config, env=env, networks=networks, mesh=mesh)
-    return learn_fn(*collected, config, networks=networks, mesh=mesh)
+    # Named scopes (here and in the halves) only label the compiled ops for profilers
+    # (scripts/profile_step.py); they change no computation.
+    with jax.named_scope("acting"):
+        collected = collect_fn(state, config, env=env, networks=networks, mesh=mesh)
+    with jax.named_scope("learning"):
+        return learn_fn(*collected, config, networks=networks, mesh=mesh)
 
 
 def _finite_flags(state: TrainState, metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
