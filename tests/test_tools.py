@@ -707,3 +707,49 @@ def test_bench_startup_times_each_part_in_its_own_process(tmp_path, capsys):
     assert startup.main([*tiny, "--parts", "timeline,fuse", "--out", str(bad)]) == 2
     assert "--parts: unknown fuse" in capsys.readouterr().err
     assert not bad.exists()
+
+
+def test_profile_step_attributes_kernels_to_the_library_scopes(tmp_path, capsys):
+    profile = _script("profile_step")
+    out = tmp_path / "profile"
+    code = profile.main(["--preset", "pendulum", "--set", "num_envs=4", "--set",
+                         "unroll_length=32", "--set", "num_minibatches=2", "--set",
+                         "num_epochs=2", "--iterations", "2", "--out", str(out)])
+    assert code == 0
+    summary = json.loads((out / "profile.json").read_text())
+    assert summary["iterations"] == 2 and len(summary["wall_ms"]) == 2
+    assert 0 < summary["busy_ms"] <= summary["span_ms"] + 1e-6
+    # Every scope of one iteration ran some kernel (the CPU's thunks stand in for kernels).
+    for scope in ("env_step", "policy", "loss_grad", "optimizer", "gae_inputs"):
+        assert summary["by_scope"][scope]["kernels"] > 0, scope
+    assert sum(v["gaps"] for v in summary["idle_gaps"].values()) >= 0
+    assert "per iteration:" in capsys.readouterr().out
+
+
+def test_profile_step_busy_time_merges_overlaps_and_scopes_pick_the_innermost():
+    profile = _script("profile_step")
+    events = [{"start": 0, "end": 10}, {"start": 5, "end": 12}, {"start": 20, "end": 25},
+              {"start": 21, "end": 22}, {"start": 40, "end": 41}]
+    busy, gaps = profile.busy_and_gaps(events)
+    assert busy == 12 + 5 + 1 and gaps == [8, 15]
+    assert profile.scope_of("jit(step)/learning/sgd/while/body/loss_grad/"
+                            "transpose(jvp(dot_general))") == "loss_grad"
+    assert profile.scope_of("jit(step)/acting/while/body/env_step/physics/add") == "physics"
+    assert profile.scope_of("jit(step)/learning/add") == "learning"
+    assert profile.scope_of(None) == "unattributed"
+    hlo = ('  %fusion.3 = f32[4]{0} fusion(f32[4]{0} %p), kind=kLoop, calls=%c, '
+           'metadata={op_name="jit(f)/sgd/mul" source_file="x.py" source_line=1}\n'
+           '  ROOT tuple.1 = (f32[4]{0}) tuple(%fusion.3)\n')
+    names = profile.op_names(hlo)
+    assert names["fusion.3"] == names["fusion_3"] == "jit(f)/sgd/mul"
+    assert "tuple.1" not in names
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--iterations", "0"], "--iterations must be at least 1"),
+    (["--set", "no_such_field=1"], "no field 'no_such_field'"),
+])
+def test_profile_step_bad_flags_exit_2_naming_them(argv, message, tmp_path, capsys):
+    profile = _script("profile_step")
+    assert profile.main(argv + ["--out", str(tmp_path)]) == 2
+    assert message in capsys.readouterr().err
