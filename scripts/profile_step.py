@@ -46,6 +46,8 @@ import benchmark  # noqa: E402
 SCOPES = ("physics", "policy", "env_step", "acting", "loss_grad", "optimizer", "sgd",
           "gae_inputs", "learning")
 GAP_BINS_US = (2.0, 10.0, 50.0, 1000.0)  # idle gaps up to each bound, and longer
+_DERIVED_LINES = ("XLA Modules", "XLA Ops", "Steps", "Launch Stats", "Source code",
+                  "TensorFlow Ops", "TensorFlow Name Scope", "Framework Ops")
 _INSTRUCTION = re.compile(r'^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{[^}]*?op_name="([^"]*)"')
 
 
@@ -92,14 +94,14 @@ def device_events(xspace_path: str) -> tuple[list[dict[str, Any]], str]:
     gpu_planes = [p for p in data.planes if p.name.startswith("/device:GPU")]
     if gpu_planes:
         source = "gpu"
-        for plane in gpu_planes:
-            for line in plane.lines:
-                if not line.name.startswith("Stream"):
-                    continue  # derived lines (XLA Ops, Modules) repeat the kernels
-                for ev in line.events:
-                    stats = dict(ev.stats)
-                    events.append({"name": ev.name, "hlo_op": stats.get("hlo_op"),
-                                   "start": ev.start_ns, "end": ev.start_ns + ev.duration_ns})
+        lines = [line for plane in gpu_planes for line in plane.lines]
+        streams = [line for line in lines if line.name.startswith("Stream")]
+        # Derived lines (XLA Ops, XLA Modules, Steps, ...) repeat the kernels' times.
+        for line in streams or [line for line in lines if line.name not in _DERIVED_LINES]:
+            for ev in line.events:
+                stats = dict(ev.stats)
+                events.append({"name": ev.name, "hlo_op": stats.get("hlo_op"),
+                               "start": ev.start_ns, "end": ev.start_ns + ev.duration_ns})
     else:
         for plane in data.planes:
             if not plane.name.startswith("/host:CPU"):
@@ -218,6 +220,9 @@ def profile(config: Any, iterations: int, out: Path) -> dict[str, Any]:
     if not paths:
         raise RuntimeError(f"the profiler wrote no trace under {trace_dir}")
     events, source = device_events(paths[-1])
+    if not events:
+        raise RuntimeError(f"the trace {paths[-1]} holds no kernel events (on a GPU: is "
+                           "CUPTI, the profiler's CUDA library, installed?)")
     summary = summarize(events, names, iterations, wall, source)
     device = jax.devices()[0]
     summary.update(device=device.device_kind, platform=device.platform,
@@ -268,7 +273,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"profile_step.py: {error}", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
-    summary = profile(config, args.iterations, args.out)
+    try:
+        summary = profile(config, args.iterations, args.out)
+    except RuntimeError as error:
+        print(f"profile_step.py: {error}", file=sys.stderr)
+        return 1
     summary.update(preset=args.preset, changes=changes,
                    xla_flags=os.environ.get("XLA_FLAGS", ""),
                    versions=benchmark._versions(),  # noqa: SLF001
