@@ -51,6 +51,11 @@ _DERIVED_LINES = ("XLA Modules", "XLA Ops", "Steps", "Launch Stats", "Source cod
 _INSTRUCTION = re.compile(r'^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{[^}]*?op_name="([^"]*)"')
 
 
+def _kernel_spelling(name: str) -> str:
+    """An HLO instruction's name as its GPU kernel is named ('.' and '-' as '_')."""
+    return re.sub(r"[.\-]", "_", name)
+
+
 def op_names(hlo_text: str) -> dict[str, str]:
     """HLO instruction name -> the op name of its metadata, from optimized HLO text; each
     name also under its kernel spelling ('.' and '-' as '_')."""
@@ -59,7 +64,7 @@ def op_names(hlo_text: str) -> dict[str, str]:
         match = _INSTRUCTION.match(line)
         if match:
             names[match.group(1)] = match.group(2)
-            names.setdefault(re.sub(r"[.\-]", "_", match.group(1)), match.group(2))
+            names.setdefault(_kernel_spelling(match.group(1)), match.group(2))
     return names
 
 
@@ -152,8 +157,8 @@ def summarize(events: list[dict[str, Any]], names: dict[str, str], iterations: i
     by_kind: dict[str, list[float]] = defaultdict(lambda: [0, 0.0])
     by_kernel: dict[str, list[Any]] = {}
     for ev in events:
-        op = names.get(ev["hlo_op"] or "") or names.get(ev["name"]) or names.get(
-            re.sub(r"[.\-]", "_", ev["name"]))
+        op = (names.get(ev["hlo_op"] or "") or names.get(ev["name"])
+              or names.get(_kernel_spelling(ev["name"])))
         scope = scope_of(op)
         duration = ev["end"] - ev["start"]
         for table, key in ((by_scope, scope), (by_kind, kind_of(ev["name"]))):
