@@ -51,6 +51,12 @@ wait_job() {  # packs every 60 s too, in case the call is cut short
     done
 }
 
+set_flags() {  # `set_flags "F=V,G=W"` -> the array sets=(--set F=V --set G=W)
+    sets=(); local fields f
+    IFS=',' read -ra fields <<< "$1"
+    for f in "${fields[@]}"; do sets+=(--set "$f"); done
+}
+
 run_jobs() {
     cd "$WORK" || exit 1
     export PYTHONPATH=/tmp/site:$WORK/src:$WORK
@@ -84,8 +90,7 @@ mujoco.__version__)" >> out/job.log 2>&1
             done ;;
         ab) i=0; IFS=';' read -ra variants <<< "${AB_SETS:-gae_unroll=1;gae_unroll=5;gae_unroll=5,sgd_unroll=4}"
             for variant in "${variants[@]}"; do
-                sets=(); IFS=',' read -ra fields <<< "$variant"
-                for f in "${fields[@]}"; do sets+=(--set "$f"); done
+                set_flags "$variant"
                 $py scripts/benchmark.py --gpu --no-merge --no-brax --out "out/ab_$i" \
                     --rows "$ab_rows" "${sets[@]}" $ab_args \
                     > "out/ab_$i.log" 2>&1
@@ -93,8 +98,7 @@ mujoco.__version__)" >> out/job.log 2>&1
             done ;;
         profile) i=0; IFS=';' read -ra variants <<< "${PROFILE_SETS:-backend=mjx;backend=generalized}"
             for variant in "${variants[@]}"; do
-                sets=(); flags=(); IFS=',' read -ra fields <<< "${variant%%|*}"
-                for f in "${fields[@]}"; do sets+=(--set "$f"); done
+                set_flags "${variant%%|*}"; flags=()
                 [ "$variant" != "${variant#*|}" ] && flags=(--xla-flags "${variant#*|}")
                 $py scripts/profile_step.py --preset brax_ant "${sets[@]}" "${flags[@]}" \
                     --out "out/profile_$i" > "out/profile_$i.log" 2>&1
