@@ -108,27 +108,36 @@ def test_a_stop_fetches_its_iteration_before_any_further_step(tmp_path, monkeypa
 
 
 def test_update_step_and_evaluator_compile_off_the_main_thread(tmp_path):
-    # A fresh run compiles its update step while the main thread builds the state, and its
-    # evaluator while the first iterations run; the first evaluation only waits for it.
+    # A fresh run lowers its update step on the main thread (tracing is Python: beside
+    # init's tracing in another thread the two would take turns on the GIL), then compiles
+    # it in a thread while the main thread builds the state; its evaluator lowers and
+    # compiles in a thread while the first iterations run; the first evaluation only waits.
     config = ppo_jax.make_config(env="pendulum", num_envs=2, unroll_length=8,
                                  num_minibatches=1, num_epochs=1, total_steps=16 * 4,
                                  log_every=2, eval_every=2, eval_episodes=2, seed=5)
-    counter = _CompileCounter()
+    lowerings = _CompileCounter()
+    compiles = _CompileCounter("Finished XLA compilation of")
     logger = logging.getLogger("jax")
-    logger.addHandler(counter)
+    for counter in (lowerings, compiles):
+        logger.addHandler(counter)
     jax.config.update("jax_log_compiles", True)  # for every thread (the context is local)
     try:
         result = runner.train_and_log(config, tmp_path / "run", quiet=True,
                                       tensorboard=False)
     finally:
         jax.config.update("jax_log_compiles", False)
-        logger.removeHandler(counter)
+        for counter in (lowerings, compiles):
+            logger.removeHandler(counter)
     assert result.status == "finished" and result.final_eval_return is not None
-    compiles = [(thread, message.split()[1])
-                for thread, message in zip(counter.threads, counter.messages, strict=True)]
-    names = {name for _, name in compiles}
-    step = [thread for thread, name in compiles if "update_step_fn" in name]
-    evaluator = [thread for thread, name in compiles if "evaluate" in name]
-    assert step == ["ppo-jax-compile"], compiles
-    assert evaluator == ["ppo-jax-compile"], compiles
-    assert names, "the counter saw no compile at all: it does not work"
+
+    def threads(counter, word, program):
+        return [thread for thread, message in zip(counter.threads, counter.messages,
+                                                  strict=True)
+                if program in message.split()[word]]
+
+    seen = list(zip(lowerings.threads, lowerings.messages, strict=True)) + list(
+        zip(compiles.threads, compiles.messages, strict=True))
+    assert threads(lowerings, 1, "update_step_fn") == ["MainThread"], seen
+    assert threads(compiles, 4, "update_step_fn") == ["ppo-jax-compile"], seen
+    assert threads(lowerings, 1, "evaluate") == ["ppo-jax-compile"], seen
+    assert threads(compiles, 4, "evaluate") == ["ppo-jax-compile"], seen

@@ -39,16 +39,18 @@ def _trees_equal(a, b):
 
 
 class _CompileCounter(logging.Handler):
-    """The "Compiling ..." messages JAX logs, and the name of the thread of each."""
+    """The "Compiling ..." messages JAX logs (one as each program's lowering begins), or
+    those starting with `prefix`, and the name of the thread of each."""
 
-    def __init__(self):
+    def __init__(self, prefix: str = "Compiling"):
         super().__init__()
+        self.prefix = prefix
         self.messages = []
         self.threads = []
 
     def emit(self, record):
         message = record.getMessage()
-        if message.startswith("Compiling"):
+        if message.startswith(self.prefix):
             self.messages.append(message)
             self.threads.append(record.threadName)
 

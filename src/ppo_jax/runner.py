@@ -610,10 +610,12 @@ class BackgroundCompile:
     side by side share the host's cores and the GIL (tracing is Python), so each finishes
     later than it would alone: three at once took 65 s each on an H100 host, where each
     alone took 29-30 s. `began_at` is the `time.time()` at which the compile began (None
-    until then); the seconds exclude the wait.
+    until then); the seconds exclude the wait and add `spent_s` (work done for this
+    compile before it, such as a lowering on the caller's thread).
     """
 
-    def __init__(self, lower: Any, *args: Any, after: BackgroundCompile | None = None):
+    def __init__(self, lower: Any, *args: Any, after: BackgroundCompile | None = None,
+                 spent_s: float = 0.0):
         self._outcome: tuple[Any, float] | BaseException | None = None
         self.began_at: float | None = None
 
@@ -622,7 +624,7 @@ class BackgroundCompile:
                 after.wait()
             start = self.began_at = time.time()
             try:
-                self._outcome = (lower(*args).compile(), time.time() - start)
+                self._outcome = (lower(*args).compile(), time.time() - start + spent_s)
             except BaseException as error:  # handed to the caller of result()
                 self._outcome = error
 
@@ -648,9 +650,16 @@ class BackgroundCompile:
 def init_while_compiling(config: PPOConfig, key: jax.Array, update_step: Any
                          ) -> tuple[TrainState, BackgroundCompile]:
     """`init(config, key)`, while `update_step` compiles in a thread from the state's shapes
-    (both compile; on a many-core host they overlap). Returns the state and the compile."""
-    compiling = BackgroundCompile(update_step.lower,
-                                  jax.eval_shape(functools.partial(init, config), key))
+    (both compile; on a many-core host they overlap). Returns the state and the compile,
+    whose seconds count the lowering too.
+
+    The step is lowered here, before init starts, and only XLA's compile runs in the
+    thread: lowering is Python (tracing), and beside init's own tracing the two take turns
+    on the GIL (brax_ant on mjx, 64 envs, this project's 2-core CPU, 2026-12-22: the
+    lowering ended 3.0-3.1 s later with both in the thread than here)."""
+    start = time.time()
+    lowered = update_step.lower(jax.eval_shape(functools.partial(init, config), key))
+    compiling = BackgroundCompile(lambda: lowered, spent_s=time.time() - start)
     return init(config, key), compiling
 
 
