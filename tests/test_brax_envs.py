@@ -11,6 +11,8 @@ end), and the kept final observation is the episode's last, not the next episode
 from __future__ import annotations
 
 import functools
+import logging
+import re
 
 import jax
 import jax.numpy as jnp
@@ -111,3 +113,64 @@ def test_needed_reset_fields_step_as_all(name, backend, reset):
     assert len(mask) == len(jax.tree.leaves(env.reset(jax.random.key(0)).pipeline_state))
     if backend == "mjx":  # MJX recomputes most of its Data every step
         assert 0 < sum(mask) < len(mask) / 2
+
+
+class _Lowerings(logging.Handler):
+    """The names of the programs JAX begins to compile ("Compiling jit(copy) ...")."""
+
+    def __init__(self):
+        super().__init__()
+        self.names = []
+
+    def emit(self, record):
+        message = record.getMessage()
+        if message.startswith("Compiling"):
+            self.names.append(message.split()[1])
+
+
+def _build_logging_compiles(build):
+    jax.clear_caches()  # so that every program the build needs is compiled, and logged
+    counter = _Lowerings()
+    logger = logging.getLogger("jax")
+    logger.addHandler(counter)
+    jax.config.update("jax_log_compiles", True)
+    try:
+        env = build()
+    finally:
+        jax.config.update("jax_log_compiles", False)
+        logger.removeHandler(counter)
+    return env, counter.names
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning", "ignore::DeprecationWarning")  # Brax's
+@pytest.mark.parametrize("name, backend", [("ant", "mjx"), ("hopper", "generalized")])
+def test_model_arrays_not_copied_builds_the_same_system_without_copy_programs(name, backend):
+    from brax import envs as brax_envs
+    from brax.io import mjcf
+
+    def build():
+        return brax_envs.get_environment(name, backend=backend)
+
+    def fast_build():
+        with environments._model_arrays_not_copied():
+            return build()
+
+    fast, fast_compiles = _build_logging_compiles(fast_build)
+    assert mjcf.jp is jnp  # put back
+    plain, plain_compiles = _build_logging_compiles(build)
+    # Brax's own build compiles a copy per shape and dtype (else the block is obsolete);
+    # within the block none.
+    assert "jit(copy)" in plain_compiles, plain_compiles
+    assert "jit(copy)" not in fast_compiles, fast_compiles
+    fast_leaves, fast_tree = jax.tree.flatten(fast.sys)
+    plain_leaves, plain_tree = jax.tree.flatten(plain.sys)
+    # The same structure (the static parts hold objects, equal but for their addresses).
+    assert re.sub(" at 0x[0-9a-f]+", "", str(fast_tree)) == re.sub(
+        " at 0x[0-9a-f]+", "", str(plain_tree))
+    for a, b in zip(fast_leaves, plain_leaves, strict=True):
+        assert type(a) is type(b)
+        if isinstance(a, jax.Array):
+            assert (a.shape, a.dtype, a.weak_type) == (b.shape, b.dtype, b.weak_type)
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        elif isinstance(a, np.ndarray):
+            np.testing.assert_array_equal(a, b)

@@ -26,8 +26,10 @@ ends were time limits; termination is `done * (1 - truncation)`.
 
 from __future__ import annotations
 
+import contextlib
+import threading
 import urllib.parse
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import jax
@@ -106,14 +108,47 @@ def make_base_env(name: str, backend: str | None = None,
     options = {"backend": backend} if backend else {}
     if base.startswith(BRAX_PREFIX):
         brax_name = base[len(BRAX_PREFIX):]
-        if brax_name in BRAX_REPLACED_BY_OURS:
-            return _on_default_device(own_envs.make(BRAX_REPLACED_BY_OURS[brax_name],
-                                                    **options))
-        from brax import envs as brax_envs
+        with _model_arrays_not_copied():
+            if brax_name in BRAX_REPLACED_BY_OURS:
+                return _on_default_device(own_envs.make(BRAX_REPLACED_BY_OURS[brax_name],
+                                                        **options))
+            from brax import envs as brax_envs
 
-        env = brax_envs.get_environment(brax_name, **options)
+            env = brax_envs.get_environment(brax_name, **options)
         return _on_default_device(brax_pipeline.use_solver_loop(env, solver_loop))
     return own_envs.make(base, **options)
+
+
+class _NumpyWithoutCopies:
+    """`jax.numpy`, but `array` is `asarray`: a device array comes back as it is."""
+
+    array = staticmethod(jnp.asarray)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(jnp, name)
+
+
+_MODEL_LOAD_LOCK = threading.RLock()
+
+
+@contextlib.contextmanager
+def _model_arrays_not_copied() -> Iterator[None]:
+    """Brax's `mjcf.load_model`, which every Brax env calls, ends by copying each array of
+    the system with `jnp.array`; most are device arrays already (MJX's `put_model` made
+    them), and JAX compiles a copy program for each shape and dtype it meets: 42 for Ant on
+    mjx (of the 58 programs its build compiles), 0.8 s of the env's 1.25 s build in a fresh
+    process on this project's 2-core CPU (2026-12-22). The
+    arrays are immutable, so within this block that `jnp.array` is `jnp.asarray`, which
+    returns them as they are (the same dtypes, weak types and values; tests/test_envs.py)."""
+    from brax.io import mjcf
+
+    with _MODEL_LOAD_LOCK:  # one swap at a time, so every block puts back the original
+        original = mjcf.jp
+        mjcf.jp = _NumpyWithoutCopies()
+        try:
+            yield
+        finally:
+            mjcf.jp = original
 
 
 def _on_default_device(env: Env) -> Env:
