@@ -44,7 +44,7 @@ import jax
 import numpy as np
 
 from ppo_jax import checkpoint as checkpoint_lib
-from ppo_jax import environments, sharding
+from ppo_jax import environments, sharding, train
 from ppo_jax import logging as log_lib
 from ppo_jax.config import PPOConfig
 from ppo_jax.evaluate import check_inline, inline_delay, make_evaluator
@@ -649,18 +649,23 @@ class BackgroundCompile:
 
 def init_while_compiling(config: PPOConfig, key: jax.Array, update_step: Any
                          ) -> tuple[TrainState, BackgroundCompile]:
-    """`init(config, key)`, while `update_step` compiles in a thread from the state's shapes
-    (both compile; on a many-core host they overlap). Returns the state and the compile,
-    whose seconds count the lowering too.
+    """`init(config, key)`, while `update_step` compiles in a thread from the state's shapes.
+    Returns the state and the step's compile, whose seconds count its lowering too.
 
-    The step is lowered here, before init starts, and only XLA's compile runs in the
-    thread: lowering is Python (tracing), and beside init's own tracing the two take turns
-    on the GIL (brax_ant on mjx, 64 envs, this project's 2-core CPU, 2026-12-22: the
-    lowering ended 3.0-3.1 s later with both in the thread than here)."""
+    The Python work (tracing init, which gives the shapes, lowering it, then lowering the
+    step) runs here, one piece after another, and each XLA compile in a thread as soon as
+    its program is lowered: init's compile overlaps the step's lowering, and the step's
+    compile overlaps init's compile and run. Two threads tracing at once would take turns
+    on the GIL (brax_ant on mjx, 64 envs, this project's 2-core CPU, 2026-12-22: the step's
+    lowering ended 3.0-3.1 s later when it ran in the thread beside init's tracing)."""
+    traced = train.init_program(config).trace(key, None)
+    init_lowered = traced.lower()
+    init_compiling = BackgroundCompile(lambda: init_lowered)
     start = time.time()
-    lowered = update_step.lower(jax.eval_shape(functools.partial(init, config), key))
-    compiling = BackgroundCompile(lambda: lowered, spent_s=time.time() - start)
-    return init(config, key), compiling
+    step_lowered = update_step.lower(traced.out_info)
+    compiling = BackgroundCompile(lambda: step_lowered, spent_s=time.time() - start)
+    init_compiled, _ = init_compiling.result()
+    return init_compiled(key, None), compiling
 
 
 def enable_compile_cache(path: str | os.PathLike) -> str:

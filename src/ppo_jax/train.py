@@ -133,6 +133,14 @@ def init(config: PPOConfig, key: jax.Array | int, hyper: Hyperparams | None = No
     return (plain if staged else short_compile)(key, hyper)
 
 
+def init_program(config: PPOConfig) -> Any:
+    """The jitted `(key, hyper) -> TrainState` that a top-level `init(config, key, hyper)`
+    runs (its compile options and device layout included), for ahead-of-time use:
+    `init_program(config).trace(key, None)` gives the state's shapes (`out_info`) and
+    lowers and compiles to the program `init` would run."""
+    return _initializer(config, sharding.resolve_mesh(config))[1]
+
+
 def _is_one_key(key: Any) -> bool:
     """A typed key of shape () or a raw uint32 key of shape (2,), as a jax or numpy array
     (also as a vmap tracer)."""
