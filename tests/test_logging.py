@@ -107,6 +107,24 @@ def test_a_stop_fetches_its_iteration_before_any_further_step(tmp_path, monkeypa
     assert events[-1] == "get"
 
 
+def test_init_while_compiling_gives_inits_state_and_a_step_for_it():
+    # Init's own program, traced and lowered ahead of time: the same state as `init`, and
+    # the step compiled from its shapes takes it (a shape or weak type apart would not).
+    config = ppo_jax.make_config(env="pendulum", num_envs=2, unroll_length=8,
+                                 num_minibatches=1, num_epochs=1, total_steps=64)
+    key = jax.random.PRNGKey(3)
+    state, compiling = runner.init_while_compiling(config, key,
+                                                   ppo_jax.make_update_step(config))
+    expected = ppo_jax.init(config, key)
+    for got, want in zip(jax.tree.leaves(state), jax.tree.leaves(expected), strict=True):
+        assert got.dtype == want.dtype and got.shape == want.shape
+        assert bool(jax.numpy.all(got == want))
+    compiled, seconds = compiling.result()
+    assert seconds > 0
+    state, _ = compiled(state)
+    assert int(state.iteration) == 1
+
+
 def test_update_step_and_evaluator_compile_off_the_main_thread(tmp_path):
     # A fresh run lowers its update step on the main thread (tracing is Python: beside
     # init's tracing in another thread the two would take turns on the GIL), then compiles
