@@ -99,7 +99,7 @@ mujoco.__version__)" >> out/job.log 2>&1
         profile) i=0; IFS=';' read -ra variants <<< "${PROFILE_SETS:-backend=mjx;backend=generalized}"
             for variant in "${variants[@]}"; do
                 set_flags "${variant%%|*}"; flags=()
-                [ "$variant" != "${variant#*|}" ] && flags=(--xla-flags "${variant#*|}")
+                [ "$variant" != "${variant#*|}" ] && flags=("--xla-flags=${variant#*|}")
                 $py scripts/profile_step.py --preset brax_ant "${sets[@]}" "${flags[@]}" \
                     --out "out/profile_$i" > "out/profile_$i.log" 2>&1
                 echo "profile_$i: $variant rc=$?" >> out/job.log
