@@ -137,9 +137,9 @@ def _model_arrays_not_copied() -> Iterator[None]:
     the system with `jnp.array`; most are device arrays already (MJX's `put_model` made
     them), and JAX compiles a copy program for each shape and dtype it meets: 42 for Ant on
     mjx (of the 58 programs its build compiles), 0.8 s of the env's 1.25 s build in a fresh
-    process on this project's 2-core CPU (2026-12-22). The
-    arrays are immutable, so within this block that `jnp.array` is `jnp.asarray`, which
-    returns them as they are (the same dtypes, weak types and values; tests/test_envs.py)."""
+    process on this project's 2-core CPU (2026-12-22). The arrays are immutable, so within
+    this block that `jnp.array` is `jnp.asarray`, which returns them as they are (the same
+    dtypes, weak types and values; tests/test_brax_envs.py)."""
     from brax.io import mjcf
 
     with _MODEL_LOAD_LOCK:  # one swap at a time, so every block puts back the original
