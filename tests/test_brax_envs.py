@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_train import _CompileCounter
 
 from ppo_jax import environments
 
@@ -115,22 +116,9 @@ def test_needed_reset_fields_step_as_all(name, backend, reset):
         assert 0 < sum(mask) < len(mask) / 2
 
 
-class _Lowerings(logging.Handler):
-    """The names of the programs JAX begins to compile ("Compiling jit(copy) ...")."""
-
-    def __init__(self):
-        super().__init__()
-        self.names = []
-
-    def emit(self, record):
-        message = record.getMessage()
-        if message.startswith("Compiling"):
-            self.names.append(message.split()[1])
-
-
 def _build_logging_compiles(build):
     jax.clear_caches()  # so that every program the build needs is compiled, and logged
-    counter = _Lowerings()
+    counter = _CompileCounter()  # the "Compiling jit(copy) ..." messages
     logger = logging.getLogger("jax")
     logger.addHandler(counter)
     jax.config.update("jax_log_compiles", True)
@@ -139,7 +127,7 @@ def _build_logging_compiles(build):
     finally:
         jax.config.update("jax_log_compiles", False)
         logger.removeHandler(counter)
-    return env, counter.names
+    return env, [message.split()[1] for message in counter.messages]
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning", "ignore::DeprecationWarning")  # Brax's
