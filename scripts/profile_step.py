@@ -18,9 +18,10 @@ kernels; on a CPU, XLA's thunks) it reports per iteration:
 - the kernels by kind (matrix products, fusions, copies) and the heaviest kernels.
 
 Writes `profile.json` (the summary) and keeps the raw trace under `--out`/trace for
-TensorBoard's profile plugin or Perfetto. `--xla-flags` runs the same with other
-`XLA_FLAGS` (e.g. `--xla_gpu_enable_command_buffer=` to launch every kernel alone, which
-also shows each kernel's HLO instruction where CUDA graphs hide it).
+TensorBoard's profile plugin or Perfetto. `--xla-flags=FLAGS` runs the same with other
+`XLA_FLAGS` (e.g. `--xla-flags=--xla_gpu_enable_command_buffer=` to launch every kernel
+alone, which also shows each kernel's HLO instruction where CUDA graphs hide it); written
+with '=', since a value that starts with '--' would be taken for an option.
 """
 
 from __future__ import annotations
@@ -259,8 +260,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="change a field of the preset (repeatable)")
     parser.add_argument("--iterations", type=int, default=3, help="traced iterations")
-    parser.add_argument("--xla-flags", help="XLA_FLAGS for this run (replaces the "
-                        "environment's)")
+    parser.add_argument("--xla-flags", metavar="FLAGS",
+                        help="XLA_FLAGS for this run (replaces the environment's); give it "
+                        "as --xla-flags=FLAGS, since FLAGS start with '--'")
     parser.add_argument("--out", type=Path, default=Path("out/profile"),
                         help="folder for profile.json and the trace")
     args = parser.parse_args(argv)
