@@ -41,3 +41,56 @@ def test_vmapped_init_calls_no_lapack_kernel():
     # The check sees LAPACK where flax's initialiser is used.
     flax_init = jax.jit(jax.vmap(lambda key: nn.initializers.orthogonal()(key, (64, 64))))
     assert 'custom_call_target="lapack' in flax_init.lower(keys).compile().as_text()
+
+
+def _dot_algorithms(hlo: str) -> list[str]:
+    """The algorithm of every dot_general in a lowered module ('-' where none is named)."""
+    return [line.split("lhs_precision_type = ")[1].split(",")[0] if "algorithm" in line
+            else "-" for line in hlo.splitlines() if "stablehlo.dot_general" in line]
+
+
+def test_network_precision_names_the_algorithm_of_every_product_forward_and_backward():
+    from ppo_jax.networks import GaussianPolicy, ValueNetwork
+    value = ValueNetwork(precision="BF16_BF16_F32")
+    policy = GaussianPolicy(action_dim=1)
+    obs = jnp.ones((5, 3))
+    value_params = value.init(jax.random.key(0), obs)
+    policy_params = policy.init(jax.random.key(0), obs)
+
+    def value_loss(params):
+        return jnp.sum(value.apply(params, obs) ** 2)
+
+    def policy_loss(params):
+        mean, log_std = policy.apply(params, obs)
+        return jnp.sum(mean ** 2) + jnp.sum(log_std)
+
+    value_dots = _dot_algorithms(jax.jit(jax.grad(value_loss)).lower(value_params).as_text())
+    policy_dots = _dot_algorithms(jax.jit(jax.grad(policy_loss)).lower(policy_params).as_text())
+    # 3 layers: 3 forward products, 3 weight gradients, 2 input gradients.
+    assert value_dots == ["bf16"] * 8, value_dots
+    assert policy_dots == ["-"] * 8, policy_dots
+    # The same parameters as the default network: the field changes the products only.
+    default = ValueNetwork().init(jax.random.key(0), obs)
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)),
+                                     value_params, default))
+
+
+def test_network_precision_is_checked_by_name_and_left_at_float32_on_the_cpu():
+    with pytest.raises(ValueError, match="^value_precision: got 'bf16'; choose one of"):
+        PPOConfig(value_precision="bf16")
+    networks = make_networks(PPOConfig(policy_precision="TF32_TF32_F32",
+                                       value_precision="BF16_BF16_F32"), action_dim=1)
+    expected = "default" if jax.default_backend() == "cpu" else "BF16_BF16_F32"
+    assert networks.value.precision == expected
+
+
+def test_training_with_bfloat16_products_chosen_runs_on_the_cpu():
+    # A single env's step: the one-row products XLA's CPU backend refuses these algorithms
+    # for, had they been kept.
+    from ppo_jax import init, make_update_step
+    config = PPOConfig(env="pendulum", num_envs=1, unroll_length=16, num_minibatches=2,
+                       num_epochs=2, policy_precision="BF16_BF16_F32",
+                       value_precision="BF16_BF16_F32")
+    state, metrics = make_update_step(config)(init(config, jax.random.key(0)))
+    assert np.isfinite(float(metrics["total_loss"]))
+    assert abs(float(metrics["first_ratio"]) - 1) < 1e-6

@@ -25,6 +25,13 @@ POLICY_STDS = ("fixed", "state")
 KERNEL_INITS = ("orthogonal", "lecun_uniform")
 ENTROPY_ESTIMATES = ("gaussian", "sample")
 OBS_STATS_UPDATES = ("after", "before")
+# The networks' matrix products: XLA's default, or one of jax.lax.DotAlgorithmPreset's
+# algorithms by name (LHS_RHS_ACCUMULATION), those that take float32 inputs and keep a
+# float32 result. On the CPU the networks' products stay float32 whatever is chosen
+# (networks.network_precision).
+MATMUL_PRECISIONS = ("default", "F32_F32_F32", "TF32_TF32_F32", "TF32_TF32_F32_X3",
+                     "BF16_BF16_F32", "BF16_BF16_F32_X3", "BF16_BF16_F32_X6",
+                     "BF16_BF16_F32_X9")
 
 
 def _field(default: Any, help: str, **kwargs: Any) -> Any:
@@ -178,6 +185,14 @@ class PPOConfig:
                                    "log-det-Jacobian at one reparameterised sample, an estimate "
                                    "of the squashed policy's entropy (Brax's; same as "
                                    "'gaussian' without squash)")
+    policy_precision: str = _field(
+        "default", "the policy network's matrix products: 'default' (XLA's choice for "
+        "float32) or a jax.lax.DotAlgorithmPreset name: F32_F32_F32 (true float32), "
+        "TF32_TF32_F32 (TF32 tensor cores), BF16_BF16_F32 (bfloat16 inputs, float32 sums), "
+        "or their _X3/_X6/_X9 multi-pass forms; the parameters, activations and gradients "
+        "stay float32. No effect on the CPU (float32 products there)")
+    value_precision: str = _field(
+        "default", "the value network's matrix products, as policy_precision")
     # Run.
     seed: int = _field(0, "random seed")
     devices: int | None = _field(None, "devices to spread the environments over; "
@@ -263,7 +278,9 @@ def validate(config: PPOConfig) -> None:
                           ("activation", ACTIVATIONS),
                           ("policy_std", POLICY_STDS), ("kernel_init", KERNEL_INITS),
                           ("entropy_estimate", ENTROPY_ESTIMATES),
-                          ("obs_stats_update", OBS_STATS_UPDATES)):
+                          ("obs_stats_update", OBS_STATS_UPDATES),
+                          ("policy_precision", MATMUL_PRECISIONS),
+                          ("value_precision", MATMUL_PRECISIONS)):
         value = getattr(c, name)
         _check(value in choices, name, f"got {value!r}; choose one of: {', '.join(choices)}")
     _check(c.backend is None or c.backend in BACKENDS, "backend",

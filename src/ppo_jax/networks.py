@@ -87,16 +87,19 @@ class MLP(nn.Module):
     out_scale: float = 1.0
     kernel_init: str = "orthogonal"
     out_bias: tuple[float, ...] | None = None
+    precision: str = "default"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         act = ACTIVATIONS[self.activation]
+        precision = None if self.precision == "default" else self.precision
         for size in self.hidden:
-            x = act(nn.Dense(size, kernel_init=_kernel_init(self.kernel_init, math.sqrt(2.0)))(x))
+            x = act(nn.Dense(size, kernel_init=_kernel_init(self.kernel_init, math.sqrt(2.0)),
+                             precision=precision)(x))
         bias_init = (nn.initializers.zeros_init() if self.out_bias is None
                      else nn.initializers.constant(jnp.asarray(self.out_bias)))
         return nn.Dense(self.out_dim, kernel_init=_kernel_init(self.kernel_init, self.out_scale),
-                        bias_init=bias_init)(x)
+                        bias_init=bias_init, precision=precision)(x)
 
 
 def softplus_inverse(y: float) -> float:
@@ -117,19 +120,20 @@ class GaussianPolicy(nn.Module):
     std: str = "fixed"
     min_std: float = 0.001
     kernel_init: str = "orthogonal"
+    precision: str = "default"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         if self.std == "fixed":
             mean = MLP(self.hidden, self.action_dim, self.activation, 0.01,
-                       self.kernel_init)(obs)
+                       self.kernel_init, precision=self.precision)(obs)
             log_std = self.param("log_std", nn.initializers.constant(self.init_log_std),
                                  (self.action_dim,))
             return mean, log_std
         raw_start = softplus_inverse(math.exp(self.init_log_std) - self.min_std)
         out_bias = (0.0,) * self.action_dim + (raw_start,) * self.action_dim
         out = MLP(self.hidden, 2 * self.action_dim, self.activation, 0.01, self.kernel_init,
-                  out_bias)(obs)
+                  out_bias, self.precision)(obs)
         mean, raw_std = jnp.split(out, 2, axis=-1)
         return mean, jnp.log(jax.nn.softplus(raw_std) + self.min_std)
 
@@ -140,10 +144,12 @@ class ValueNetwork(nn.Module):
     hidden: Sequence[int] = (64, 64)
     activation: str = "tanh"
     kernel_init: str = "orthogonal"
+    precision: str = "default"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
-        return MLP(self.hidden, 1, self.activation, 1.0, self.kernel_init)(obs)[..., 0]
+        return MLP(self.hidden, 1, self.activation, 1.0, self.kernel_init,
+                   precision=self.precision)(obs)[..., 0]
 
 
 class Params(NamedTuple):
@@ -165,11 +171,34 @@ class Networks(NamedTuple):
         return Params(self.policy.init(policy_key, dummy), self.value.init(value_key, dummy))
 
 
+def network_precision(field: str, precision: str) -> str:
+    """The precision the networks' products get for a config's `field` on JAX's default
+    backend.
+
+    On the CPU this is always "default" (float32 products): XLA's CPU backend ignores these
+    algorithms for some shapes and refuses them for others (a product with one row, as in a
+    single env's step). Elsewhere the backend must be able to run the algorithm; a
+    ValueError names the field where it cannot, before a training program is traced with it.
+    """
+    platform = jax.default_backend()
+    if precision == "default" or platform == "cpu":
+        return "default"
+    x = jax.ShapeDtypeStruct((2, 2), jnp.float32)
+    try:
+        jax.jit(lambda a: jnp.dot(a, a, precision=precision)).lower(x).compile()
+    except Exception as err:  # noqa: BLE001 - the backend's refusal, reworded
+        raise ValueError(f"{field}: {precision!r} is not supported on this backend "
+                         f"({platform}): {str(err).splitlines()[0]}") from None
+    return precision
+
+
 def make_networks(config: Any, action_dim: int) -> Networks:
     """Builds the policy and value modules a `PPOConfig` describes."""
     return Networks(
         policy=GaussianPolicy(action_dim, tuple(config.policy_hidden), config.activation,
                               config.init_log_std, config.policy_std, config.min_std,
-                              config.kernel_init),
-        value=ValueNetwork(tuple(config.value_hidden), config.activation, config.kernel_init),
+                              config.kernel_init,
+                              network_precision("policy_precision", config.policy_precision)),
+        value=ValueNetwork(tuple(config.value_hidden), config.activation, config.kernel_init,
+                           network_precision("value_precision", config.value_precision)),
     )
