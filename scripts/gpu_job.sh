@@ -23,6 +23,10 @@
 #              variants split by ';', each a space-separated list of VAR=VALUE set in that
 #              process's environment ('-': none; default: none, no preallocation, the platform
 #              allocator), e.g. for whether the device allocator makes a process slow: out/envab_<i>
+#   placement  bench_placement.py once per variant of PLACEMENT_ARGS (split by ';', each its
+#              arguments; default "--train brax_ant"): whether the raw env step's rate follows
+#              what else lies in device memory (spacers, batch sizes, a train state held):
+#              out/placement_<i>.json
 #   startup    bench_startup.py on brax_ant, generalized and mjx: where the start goes
 #              (STARTUP_PARTS: its --parts, default its own; e.g. "fused,collect,learn,halves"
 #              for whether the two halves compiled side by side would shorten the start)
@@ -140,6 +144,13 @@ mujoco.__version__)" >> out/job.log 2>&1
                     --out "out/envab_$i" --rows "$ab_rows" $ab_args > "out/envab_$i.log" 2>&1
                 echo "envab_$i: '$variant' rc=$?" >> out/job.log; i=$((i + 1))
             done ;;
+        placement) i=0; IFS=';' read -ra variants <<< "${PLACEMENT_ARGS:---train brax_ant}"
+            for variant in "${variants[@]}"; do
+                read -ra pargs <<< "$variant"
+                $py scripts/bench_placement.py "${pargs[@]}" --out "out/placement_$i.json" \
+                    > "out/placement_$i.log" 2>&1
+                echo "placement_$i: '$variant' rc=$?" >> out/job.log; i=$((i + 1))
+            done ;;
         startup) for backend in generalized mjx; do
                 $py scripts/bench_startup.py --preset brax_ant --set backend=$backend \
                     ${STARTUP_PARTS:+--parts "$STARTUP_PARTS"} \
@@ -164,7 +175,8 @@ start)
     echo "# $(date -u +%F) JOBS='${JOBS:-t1}' T1_TASKS='${T1_TASKS:-}' BENCH_ROWS='${BENCH_ROWS:-}'" \
         > out/job.log
     export JOBS T1_TASKS T1_ARGS BENCH_ROWS BENCH_BUDGET BENCH_ARGS SOLVER_ARGS AB_SETS AB_XLA \
-        AB_ROWS AB_ARGS AB_AUTOTUNE AB_ENV PROFILE_SETS STARTUP_PARTS
+        AB_ROWS AB_ARGS AB_AUTOTUNE AB_ENV PROFILE_SETS STARTUP_PARTS \
+        PLACEMENT_ARGS
     setsid nohup bash "$WORK/scripts/gpu_job.sh" run 0 < /dev/null > out/driver.log 2>&1 &
     wait_job; pack ;;
 poll) wait_job; pack ;;
