@@ -14,7 +14,10 @@ compiled raw program, in one process:
 3. with `--train PRESET`: after training PRESET for a few iterations, once with the train
    state still held and once after it was deleted.
 
-Writes one JSON object (`--out`) of the measured rates; prints one line per measurement.
+Each measurement records the GPU's clocks, power draw, temperature and active clock-throttle
+reasons as `nvidia-smi` reports them right after it (None where there is no nvidia-smi), so a
+slow kind of process can be told apart from a throttled card. Writes one JSON object (`--out`)
+of the measured rates; prints one line per measurement.
 
   python scripts/bench_placement.py --out benchmarks/placement.json
 """
@@ -24,6 +27,8 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import shutil
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -41,6 +46,23 @@ def _ints(text: str) -> list[int]:
     return values
 
 
+GPU_QUERY = ("clocks.sm", "clocks.mem", "power.draw", "temperature.gpu",
+             "clocks_throttle_reasons.active")
+
+
+def gpu_state() -> dict[str, str] | None:
+    """The first GPU's clocks, power, temperature and throttle reasons, or None."""
+    if shutil.which("nvidia-smi") is None:
+        return None
+    try:
+        out = subprocess.run(["nvidia-smi", f"--query-gpu={','.join(GPU_QUERY)}",
+                              "--format=csv,noheader"], capture_output=True, text=True,
+                             timeout=10, check=True).stdout.splitlines()[0]
+    except (OSError, subprocess.SubprocessError, IndexError):
+        return None
+    return dict(zip(GPU_QUERY, (v.strip() for v in out.split(",")), strict=False))
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default="brax/ant")
@@ -54,12 +76,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="a change to --train's preset (repeatable)")
     p.add_argument("--train-iterations", type=int, default=3)
+    p.add_argument("--after-repeats", type=int, default=3,
+                   help="with --train: times the raw step is timed after the state was deleted")
+    p.add_argument("--after-gap-s", type=float, default=10.0,
+                   help="seconds of idle between those timings (does a slow kind recover?)")
     p.add_argument("--compile-only", action="store_true",
                    help="with --train: compile the update step (init runs) but never run it")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
     if args.steps <= 0 or args.seconds <= 0 or args.train_iterations <= 0:
         p.error("--steps, --seconds and --train-iterations must be positive")
+    if args.after_repeats < 1 or args.after_gap_s < 0:
+        p.error("--after-repeats must be positive and --after-gap-s non-negative")
     return args
 
 
@@ -105,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         return args.steps * num_envs * calls / (time.perf_counter() - began)
 
     def record(part: str, entry: dict[str, Any]) -> None:
+        entry = {**entry, "gpu": gpu_state()}
         results[part].append(entry)
         print(part, json.dumps(entry), flush=True)
         if args.out:
@@ -146,7 +175,11 @@ def main(argv: list[str] | None = None) -> int:
         record("train", {"what": "raw, train state held", "sps": rate(base)})
         del state, metrics
         gc.collect()
-        record("train", {"what": "raw, train state deleted", "sps": rate(base)})
+        for i in range(args.after_repeats):
+            if i:
+                time.sleep(args.after_gap_s)
+            record("train", {"what": "raw, train state deleted", "sps": rate(base),
+                             "idle_s_before": args.after_gap_s if i else 0.0})
     return 0
 
 

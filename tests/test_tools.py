@@ -866,3 +866,32 @@ def test_profile_step_bad_flags_exit_2_naming_them(argv, message, tmp_path, caps
     profile = _script("profile_step")
     assert profile.main(argv + ["--out", str(tmp_path)]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_bench_placement_times_the_raw_step_in_each_part_and_refuses_bad_input(tmp_path,
+                                                                               capsys):
+    placement = _script("bench_placement")
+    out = tmp_path / "placement.json"
+    assert placement.main(["--env", "brax/inverted_pendulum", "--backend", "generalized",
+                           "--num-envs", "4,8", "--spacers-mib", "0,1", "--steps", "5",
+                           "--seconds", "0.05", "--train", "brax_inverted_pendulum",
+                           "--set", "num_minibatches=2", "--set", "unroll_length=8",
+                           "--set", "gae_segment_length=4", "--train-iterations", "1",
+                           "--after-repeats", "2", "--after-gap-s", "0",
+                           "--out", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert [e["spacer_mib"] for e in data["spacers"]] == [0, 1]
+    assert [e["num_envs"] for e in data["num_envs"]] == [8]
+    assert [e["what"] for e in data["train"]] == [
+        "trained", "raw, train state held", "raw, train state deleted",
+        "raw, train state deleted"]
+    assert data["train"][0]["reset"] == "cached"
+    rates = [e["sps"] for part in ("spacers", "num_envs") for e in data[part]]
+    rates += [e["sps"] for e in data["train"][1:]]
+    assert all(math.isfinite(r) and r > 0 for r in rates), rates
+    assert all("gpu" in e for e in data["train"])
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as err:
+        placement.main(["--spacers-mib", "0,x"])
+    assert err.value.code == 2
+    assert "expected comma-separated integers, got '0,x'" in capsys.readouterr().err
