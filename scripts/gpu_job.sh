@@ -71,6 +71,22 @@ set_flags() {  # `set_flags "F=V,G=W"` -> the array sets=(--set F=V --set G=W)
     for f in "${fields[@]}"; do sets+=(--set "$f"); done
 }
 
+# `env_variants NAME KIND "V1;V2;..."`: benchmark.py --no-brax on the ab rows once per variant,
+# each in its own process environment: KIND xla, a variant is one XLA_FLAGS value; KIND vars,
+# a space-separated list of VAR=VALUE ('-': nothing set). Writes out/NAME_<i>.
+env_variants() {
+    local name=$1 kind=$2 i=0 variant variants assignments
+    IFS=';' read -ra variants <<< "$3"
+    for variant in "${variants[@]}"; do
+        [ "$variant" = "-" ] && variant=""
+        if [ "$kind" = xla ]; then assignments=("XLA_FLAGS=$variant")
+        else read -ra assignments <<< "$variant"; fi
+        env "${assignments[@]}" $py scripts/benchmark.py --gpu --no-merge --no-brax \
+            --out "out/${name}_$i" --rows "$ab_rows" $ab_args > "out/${name}_$i.log" 2>&1
+        echo "${name}_$i: '$variant' rc=$?" >> out/job.log; i=$((i + 1))
+    done
+}
+
 run_jobs() {
     cd "$WORK" || exit 1
     export PYTHONPATH=/tmp/site:$WORK/src:$WORK
@@ -128,22 +144,8 @@ mujoco.__version__)" >> out/job.log 2>&1
                 echo "profile_$i: $variant rc=$?" >> out/job.log
                 rm -rf "out/profile_$i/trace"; i=$((i + 1))
             done ;;
-        xla) i=0; IFS=';' read -ra variants <<< "${AB_XLA:--;--xla_gpu_autotune_level=0;--xla_gpu_enable_triton_gemm=false;--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL}"
-            for variant in "${variants[@]}"; do
-                [ "$variant" = "-" ] && variant=""
-                XLA_FLAGS="$variant" $py scripts/benchmark.py --gpu --no-merge --no-brax \
-                    --out "out/xla_$i" --rows "$ab_rows" $ab_args \
-                    > "out/xla_$i.log" 2>&1
-                echo "xla_$i: XLA_FLAGS='$variant' rc=$?" >> out/job.log; i=$((i + 1))
-            done ;;
-        envab) i=0; IFS=';' read -ra variants <<< "${AB_ENV:--;XLA_PYTHON_CLIENT_PREALLOCATE=false;XLA_PYTHON_CLIENT_ALLOCATOR=platform}"
-            for variant in "${variants[@]}"; do
-                [ "$variant" = "-" ] && variant=""
-                read -ra assignments <<< "$variant"
-                env "${assignments[@]}" $py scripts/benchmark.py --gpu --no-merge --no-brax \
-                    --out "out/envab_$i" --rows "$ab_rows" $ab_args > "out/envab_$i.log" 2>&1
-                echo "envab_$i: '$variant' rc=$?" >> out/job.log; i=$((i + 1))
-            done ;;
+        xla) env_variants xla xla "${AB_XLA:--;--xla_gpu_autotune_level=0;--xla_gpu_enable_triton_gemm=false;--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL}" ;;
+        envab) env_variants envab vars "${AB_ENV:--;XLA_PYTHON_CLIENT_PREALLOCATE=false;XLA_PYTHON_CLIENT_ALLOCATOR=platform}" ;;
         placement) i=0; IFS=';' read -ra variants <<< "${PLACEMENT_ARGS:---train brax_ant}"
             for variant in "${variants[@]}"; do
                 read -ra pargs <<< "$variant"
