@@ -83,6 +83,7 @@ class Row:
     config_changes: dict[str, Any] | None = None  # --set FIELD=VALUE, over the preset
     start_only: bool = False      # a worker that stops after the first iterations (--start-repeats)
     raw_first: bool = False       # also time the raw env step before ours (--raw-first)
+    rate_only: bool = False       # a worker that times ours' rate and stops (--reset-processes)
 
     @property
     def name(self) -> str:
@@ -399,7 +400,7 @@ def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) ->
     _log(f"ours {row.name}: {r['sps']:,.0f} steps/s, compile {r['compile_s']:.1f} s, "
          f"first iteration {r['first_done'] - launched:.1f} s after launch"
          + (" (raw measured first)" if row.raw_first else ""))
-    if row.start_only:
+    if row.start_only or row.rate_only:
         return
 
     def remaining() -> float:
@@ -750,6 +751,35 @@ def repeat_starts(row: Row, data: dict[str, Any], repeats: int, deadline: float,
     return errors
 
 
+def reset_processes(row: Row, data: dict[str, Any], deadline: float, out_dir: Path, log,
+                    *, cache: Path | None = None) -> list[str]:
+    """Ours' rate with each reset mode other than the preset's (`data["reset"]`), each in an
+    ours worker of its own that trains, times and stops (`ours_<mode>_sps`,
+    `reset_variants_process: "own"`), instead of after the preset's mode in ours' process,
+    where a run can slow what follows it. Returns the errors."""
+    from ppo_jax.config import RESETS
+
+    errors: list[str] = []
+    if data.get("reset") not in RESETS:
+        return ["reset processes: ours' worker recorded no reset mode"]
+    data["reset_variants_process"] = "own"
+    for mode in (m for m in RESETS if m != data["reset"]):
+        left = deadline - _now()
+        if left < 40:
+            errors.append(f"reset processes: out of time budget before reset={mode}")
+            break
+        variant = dataclasses.replace(
+            row, rate_only=True, reset_variants=False, evaluate=False, raw_first=False,
+            config_changes={**(row.config_changes or {}), "reset": mode})
+        got = _spawn("ours", variant, out_dir, min(row.ours_budget_s, left - 5), log,
+                     cache=cache)
+        errors += [f"reset={mode}: {e}" for e in got.get("errors", [])]
+        for field in ("sps", "compile_s", "iteration_s"):
+            if got.get(f"ours_{field}") is not None:
+                data[f"ours_{mode}_{field}"] = got[f"ours_{field}"]
+    return errors
+
+
 def _ratio(a: Any, b: Any) -> float | None:
     return a / b if isinstance(a, (int, float)) and isinstance(b, (int, float)) and b else None
 
@@ -884,9 +914,14 @@ def run_parent(args: argparse.Namespace, rows: list[Row]) -> int:
         # Leave Brax's trainer the time it needs in this row: ours drops its optional
         # measurements first.
         ours_s = min(row.ours_budget_s, max(left - 5 - (0 if args.no_brax else 65), left / 2))
-        ours = _spawn("ours", row, out_dirs[0], ours_s, log, cache=args.compile_cache)
+        ours_row = dataclasses.replace(row, reset_variants=row.reset_variants
+                                       and not args.reset_processes)
+        ours = _spawn("ours", ours_row, out_dirs[0], ours_s, log, cache=args.compile_cache)
         errors = data["errors"] + ours.pop("errors", [])
         data.update(ours)
+        if args.reset_processes and row.reset_variants:
+            errors += reset_processes(row, data, deadline - (0 if args.no_brax else 65),
+                                      out_dirs[0], log, cache=args.compile_cache)
         iterations = ours.get("ours_iterations", row.min_iterations)
         left = deadline - _now()
         if args.no_brax:
@@ -995,7 +1030,8 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
         "process of its own (rows without the note 'raw in its own process' timed it after",
         "ours, in ours' process, where a run can slow what follows it). ours: the",
         "preset as it is, its reset mode in 'ours reset'; 'ours <mode> SPS': the same preset",
-        "with the other reset modes, timed after it in ours' process (`rollout`: fresh starts",
+        "with the other reset modes, timed after it in ours' process, or each in a process",
+        "of its own where the row's notes say so (`--reset-processes`; `rollout`: fresh starts",
         "drawn once per rollout; `cached`:",
         "every slot restarts from its first state, Brax's behaviour; `random`: a fresh start",
         "every episode, an env.reset computed every step). start->1st iter: from the worker",
@@ -1030,6 +1066,8 @@ def write_results(results: list[dict[str, Any]], out_dir: Path, *, tiny: bool) -
             digits = 4 if 0 < gap < 0.005 else 2  # a miss that two digits would round away
             notes.append(f"ours/raw {r['ours_over_raw']:.{digits}f} against the target 0.8 "
                          + ("(met)" if gap <= 0 else f"(missed by {gap:.{digits}f})"))
+        if r.get("reset_variants_process") == "own":
+            notes.append("the other reset modes each in a process of its own")
         for mode in RESETS:
             if r.get(f"ours_{mode}_over_raw") is not None:
                 notes.append(f"reset=\"{mode}\": ours/raw {r[f'ours_{mode}_over_raw']:.2f}"
@@ -1182,6 +1220,11 @@ def main(argv: list[str] | None = None) -> int:
                              "ours is compiled (raw_first_sps beside raw_sps, timed after "
                              "ours): whether ours' programs change the raw rate of the "
                              "process. Such a row records no start figures of ours")
+    parser.add_argument("--reset-processes", action="store_true",
+                        help="time ours with each reset mode other than the preset's in a "
+                             "worker process of its own (each one compile more), instead of "
+                             "after the preset's mode in ours' process, where a run can slow "
+                             "the programs after it")
     parser.add_argument("--solver-loop", choices=SOLVER_LOOPS, default=None,
                         help="generalized rows: our trainer's and the raw rate's contact-solver "
                              "loop (default: the preset's, PPOConfig's 'parallel' unless it "

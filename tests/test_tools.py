@@ -332,6 +332,46 @@ def test_benchmark_start_repeats_alternate_and_report_medians(tmp_path, monkeypa
     assert exit_info.value.code == 2
 
 
+def test_benchmark_reset_processes_time_each_other_mode_in_a_worker_of_its_own(tmp_path,
+                                                                              monkeypatch):
+    # --reset-processes: ours' own worker skips the other reset modes; each runs in an ours
+    # worker of its own that only times the rate, with the mode as a change to the preset.
+    benchmark = _script("benchmark")
+    spawned = []
+
+    def fake_run(cmd, env, **kwargs):
+        kind = cmd[cmd.index("--worker") + 1]
+        row = json.loads(cmd[cmd.index("--row") + 1])
+        mode = (row["config_changes"] or {}).get("reset", "cached")
+        spawned.append((kind, mode, row["rate_only"], row["reset_variants"]))
+        rates = {"cached": 90.0, "random": 120.0, "rollout": 100.0}
+        result = {"errors": [], "raw_sps": 200.0, "raw_process": "own"} if kind == "raw" else {
+            "errors": [], "ours_sps": rates[mode], "ours_compile_s": 10.0,
+            "ours_iteration_s": 1.0, "reset": mode}
+        Path(cmd[cmd.index("--result") + 1]).write_text(json.dumps(result))
+        return subprocess.CompletedProcess(cmd, 0, stdout="")
+
+    monkeypatch.setattr(benchmark.subprocess, "run", fake_run)
+    monkeypatch.setattr(benchmark, "default_backend", lambda: "gpu")
+    out = tmp_path / "out"
+    assert benchmark.main(["--rows", "ant/mjx", "--no-brax", "--reset-processes",
+                           "--out", str(out), "--no-merge"]) == 0
+    assert spawned == [("raw", "cached", False, True), ("ours", "cached", False, False),
+                       ("ours", "random", True, False), ("ours", "rollout", True, False)]
+    row = json.loads((out / "results.json").read_text())[0]
+    assert (row["ours_sps"], row["ours_random_sps"], row["ours_rollout_sps"]) == (
+        90.0, 120.0, 100.0)
+    assert row["ours_random_over_raw"] == 0.6 and row["reset_variants_process"] == "own"
+    text = (out / "RESULTS.md").read_text()
+    assert "the other reset modes each in a process of its own" in text
+    assert 'reset="random": ours/raw 0.60' in text
+    # Without the flag ours' worker times them after the preset's mode, in its process.
+    spawned.clear()
+    assert benchmark.main(["--rows", "ant/mjx", "--no-brax", "--out", str(out),
+                           "--no-merge"]) == 0
+    assert spawned == [("raw", "cached", False, True), ("ours", "cached", False, True)]
+
+
 @pytest.mark.parametrize("ratio, note", [
     (0.7997, "ours/raw 0.7997 against the target 0.8 (missed by 0.0003)"),
     (0.7, "ours/raw 0.70 against the target 0.8 (missed by 0.10)"),
@@ -385,6 +425,13 @@ def test_benchmark_raw_first_times_raw_before_ours_and_drops_the_start(tmp_path,
     benchmark.worker_ours(dataclasses.replace(row, raw_first=False), rec, launched,
                           benchmark._now() + 120.0)
     assert order == ["ours", "raw_after"] and rec.data["ours_first_iter_s"] == 9.0
+    # A rate-only worker (--reset-processes) trains, records its rate and stops.
+    order.clear()
+    rec_rate = benchmark._Recorder(str(tmp_path / "result3.json"))
+    benchmark.worker_ours(dataclasses.replace(row, rate_only=True, raw_first=False,
+                                              sgd_breakdown=True),
+                          rec_rate, launched, benchmark._now() + 120.0)
+    assert order == ["ours"] and rec_rate.data["ours_sps"] == 1.0
     marks = rec.data["ours_start_marks"]
     assert list(marks) == ["worker", "begin", "first_iteration"]
     assert 10.0 <= marks["worker"] < 20.0 and marks["first_iteration"] == 9.0
