@@ -94,3 +94,16 @@ def test_training_with_bfloat16_products_chosen_runs_on_the_cpu():
     state, metrics = make_update_step(config)(init(config, jax.random.key(0)))
     assert np.isfinite(float(metrics["total_loss"]))
     assert abs(float(metrics["first_ratio"]) - 1) < 1e-6
+
+
+def test_network_precision_a_backend_refuses_is_a_one_line_error_naming_the_field(
+        monkeypatch):
+    # Off the CPU the algorithm is tried on a small product first; stand in for a GPU that
+    # refuses it with the CPU's own refusal of TF32.
+    from ppo_jax import networks
+    monkeypatch.setattr(networks.jax, "default_backend", lambda: "gpu")
+    with pytest.raises(ValueError, match=r"^policy_precision: 'TF32_TF32_F32' is not "
+                       r"supported on this backend \(gpu\): ") as err:
+        networks.network_precision("policy_precision", "TF32_TF32_F32")
+    assert "\n" not in str(err.value)
+    assert networks.network_precision("value_precision", "F32_F32_F32") == "F32_F32_F32"

@@ -10,6 +10,7 @@ for the value head) or, as Brax, lecun_uniform for every layer; biases start at 
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
@@ -183,13 +184,23 @@ def network_precision(field: str, precision: str) -> str:
     platform = jax.default_backend()
     if precision == "default" or platform == "cpu":
         return "default"
+    refusal = _refusal(precision, platform)
+    if refusal:
+        raise ValueError(f"{field}: {precision!r} is not supported on this backend "
+                         f"({platform}): {refusal}")
+    return precision
+
+
+@functools.cache
+def _refusal(precision: str, platform: str) -> str | None:
+    """The first line of the backend's error for a small product at `precision`, or None
+    (a compile per precision and platform, once per process)."""
     x = jax.ShapeDtypeStruct((2, 2), jnp.float32)
     try:
         jax.jit(lambda a: jnp.dot(a, a, precision=precision)).lower(x).compile()
     except Exception as err:  # noqa: BLE001 - the backend's refusal, reworded
-        raise ValueError(f"{field}: {precision!r} is not supported on this backend "
-                         f"({platform}): {str(err).splitlines()[0]}") from None
-    return precision
+        return str(err).splitlines()[0] if str(err) else type(err).__name__
+    return None
 
 
 def make_networks(config: Any, action_dim: int) -> Networks:
