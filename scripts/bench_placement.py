@@ -14,7 +14,8 @@ compiled raw program, in one process:
 3. with `--train PRESET`: after training PRESET for a few iterations, once with the train
    state still held and once after it was deleted.
 
-Each measurement records the GPU's clocks, power draw, temperature and active clock-throttle
+Each measurement records the host's CPU seconds per wall second while timing and the
+process's threads, and the GPU's clocks, power draw, temperature and active clock-throttle
 reasons as `nvidia-smi` reports them right after it (None where there is no nvidia-smi), so a
 slow kind of process can be told apart from a throttled card. Writes one JSON object (`--out`)
 of the measured rates; prints one line per measurement.
@@ -61,6 +62,17 @@ def gpu_state() -> dict[str, str] | None:
     except (OSError, subprocess.SubprocessError, IndexError):
         return None
     return dict(zip(GPU_QUERY, (v.strip() for v in out.split(",")), strict=False))
+
+
+def os_threads() -> int | None:
+    """The process's threads as Linux counts them, or None elsewhere."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Threads:"):
+                return int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -120,17 +132,22 @@ def main(argv: list[str] | None = None) -> int:
         keys = jax.random.split(jax.random.key(1), num_envs)
         return jax.block_until_ready(jax.jit(jax.vmap(env.reset))(keys))
 
-    def rate(num_envs: int) -> float:
+    def rate(num_envs: int) -> dict[str, Any]:
+        """The raw rate at num_envs, with the host's side of it: the process's CPU seconds
+        per wall second while timing (a thread left spinning would raise it) and its
+        threads."""
         compiled = program(num_envs)
         state = compiled(fresh_state(num_envs), jax.random.key(2))  # warm-up
         jax.block_until_ready(state)
-        calls, began = 0, time.perf_counter()
+        calls, began, cpu = 0, time.perf_counter(), time.process_time()
         while calls < 2 or time.perf_counter() - began < args.seconds:
             state = compiled(state, jax.random.key(3 + calls))
             calls += 1
         jax.block_until_ready(state)
+        wall, cpu = time.perf_counter() - began, time.process_time() - cpu
         del state
-        return args.steps * num_envs * calls / (time.perf_counter() - began)
+        return {"sps": args.steps * num_envs * calls / wall,
+                "host_cpu_per_wall": cpu / wall, "os_threads": os_threads()}
 
     def record(part: str, entry: dict[str, Any]) -> None:
         entry = {**entry, "gpu": gpu_state()}
@@ -143,11 +160,11 @@ def main(argv: list[str] | None = None) -> int:
     base = args.num_envs[0]
     for mib in args.spacers_mib:
         spacer = jax.block_until_ready(jnp.ones((mib * 2**18,), jnp.float32)) if mib else None
-        record("spacers", {"spacer_mib": mib, "num_envs": base, "sps": rate(base)})
+        record("spacers", {"spacer_mib": mib, "num_envs": base, **rate(base)})
         del spacer
         gc.collect()
     for n in args.num_envs[1:]:
-        record("num_envs", {"num_envs": n, "sps": rate(n)})
+        record("num_envs", {"num_envs": n, **rate(n)})
     if args.train:
         import ppo_jax
         from ppo_jax.config import PRESETS, PPOConfig
@@ -172,13 +189,13 @@ def main(argv: list[str] | None = None) -> int:
                          "preset": args.train, "changes": changes, "reset": config.reset,
                          "iterations": 0 if args.compile_only else args.train_iterations,
                          "s_with_compile": time.perf_counter() - t})
-        record("train", {"what": "raw, train state held", "sps": rate(base)})
+        record("train", {"what": "raw, train state held", **rate(base)})
         del state, metrics
         gc.collect()
         for i in range(args.after_repeats):
             if i:
                 time.sleep(args.after_gap_s)
-            record("train", {"what": "raw, train state deleted", "sps": rate(base),
+            record("train", {"what": "raw, train state deleted", **rate(base),
                              "idle_s_before": args.after_gap_s if i else 0.0})
     return 0
 

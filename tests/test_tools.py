@@ -937,6 +937,9 @@ def test_bench_placement_times_the_raw_step_in_each_part_and_refuses_bad_input(t
     rates += [e["sps"] for e in data["train"][1:]]
     assert all(math.isfinite(r) and r > 0 for r in rates), rates
     assert all("gpu" in e for e in data["train"])
+    timed = data["spacers"] + data["num_envs"] + data["train"][1:]
+    assert all(e["host_cpu_per_wall"] > 0 for e in timed)
+    assert all(e["os_threads"] is None or e["os_threads"] >= 1 for e in timed)
     capsys.readouterr()
     with pytest.raises(SystemExit) as err:
         placement.main(["--spacers-mib", "0,x"])
