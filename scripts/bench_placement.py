@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import itertools
 import json
 import shutil
 import subprocess
@@ -34,6 +35,9 @@ import sys
 import time
 from pathlib import Path
 from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # scripts/, for benchmark.py's helpers
+import benchmark  # noqa: E402
 
 
 def _ints(text: str) -> list[int]:
@@ -100,6 +104,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error("--steps, --seconds and --train-iterations must be positive")
     if args.after_repeats < 1 or args.after_gap_s < 0:
         p.error("--after-repeats must be positive and --after-gap-s non-negative")
+    args.changes, args.config = {}, None
+    if args.train:  # checked before the raw timings, which take minutes on a GPU
+        try:
+            args.changes = benchmark.parse_changes(args.set)
+            from ppo_jax.config import make_config
+            args.config = make_config(args.train, **{"num_envs": args.num_envs[0],
+                                                     "backend": args.backend, **args.changes})
+        except (ValueError, TypeError) as error:
+            p.error(str(error))
     return args
 
 
@@ -139,14 +152,14 @@ def main(argv: list[str] | None = None) -> int:
         compiled = program(num_envs)
         state = compiled(fresh_state(num_envs), jax.random.key(2))  # warm-up
         jax.block_until_ready(state)
-        calls, began, cpu = 0, time.perf_counter(), time.process_time()
-        while calls < 2 or time.perf_counter() - began < args.seconds:
-            state = compiled(state, jax.random.key(3 + calls))
-            calls += 1
-        jax.block_until_ready(state)
-        wall, cpu = time.perf_counter() - began, time.process_time() - cpu
+        keys = (jax.random.key(3 + i) for i in itertools.count())
+        cpu = time.process_time()
+        state, times = benchmark._time_calls(  # noqa: SLF001
+            lambda state: compiled(state, next(keys)), state, target_s=args.seconds,
+            min_calls=2, max_calls=10_000)
+        cpu, wall = time.process_time() - cpu, sum(times)
         del state
-        return {"sps": args.steps * num_envs * calls / wall,
+        return {"sps": args.steps * num_envs * len(times) / wall,
                 "host_cpu_per_wall": cpu / wall, "os_threads": os_threads()}
 
     def record(part: str, entry: dict[str, Any]) -> None:
@@ -167,14 +180,8 @@ def main(argv: list[str] | None = None) -> int:
         record("num_envs", {"num_envs": n, **rate(n)})
     if args.train:
         import ppo_jax
-        from ppo_jax.config import PRESETS, PPOConfig
 
-        sys.path.insert(0, str(Path(__file__).resolve().parent))
-        from benchmark import parse_changes
-
-        changes = parse_changes(args.set)
-        config = PPOConfig(**{**PRESETS[args.train], "num_envs": base, "backend": args.backend,
-                              **changes})
+        config, changes = args.config, args.changes
         step = ppo_jax.make_update_step(config)
         state = ppo_jax.init(config, jax.random.key(0))
         t = time.perf_counter()

@@ -945,3 +945,11 @@ def test_bench_placement_times_the_raw_step_in_each_part_and_refuses_bad_input(t
         placement.main(["--spacers-mib", "0,x"])
     assert err.value.code == 2
     assert "expected comma-separated integers, got '0,x'" in capsys.readouterr().err
+    # A bad preset or change is refused before the raw timings, in one line.
+    for argv, message in ((["--train", "nope"], "preset: unknown preset 'nope'"),
+                          (["--train", "brax_ant", "--set", "num_minibatches=0"],
+                           "num_minibatches: must be a positive integer, got 0")):
+        with pytest.raises(SystemExit) as err:
+            placement.main(argv)
+        assert err.value.code == 2
+        assert message in capsys.readouterr().err
