@@ -81,9 +81,10 @@ class Row:
     raw_budget_s: float = 90.0    # the raw worker's
     solver_loop: str | None = None  # ours and raw on generalized; None: the preset's
     config_changes: dict[str, Any] | None = None  # --set FIELD=VALUE, over the preset
-    start_only: bool = False      # a worker that stops after the first iterations (--start-repeats)
+    # Where ours' worker stops early: "start", after its first two iterations (--start-repeats);
+    # "rate", once its rate is timed (--reset-processes); None: the whole worker.
+    stop_after: str | None = None
     raw_first: bool = False       # also time the raw env step before ours (--raw-first)
-    rate_only: bool = False       # a worker that times ours' rate and stops (--reset-processes)
 
     @property
     def name(self) -> str:
@@ -379,8 +380,8 @@ def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) ->
             rec.error("raw first", exc)
     _log(f"ours {row.name}: start ({config.batch_size} transitions per iteration)")
     state, r = _train_ours(row, config, target_s=row.target_s,
-                           min_iterations=2 if row.start_only else row.min_iterations,
-                           max_iterations=2 if row.start_only else row.max_iterations)
+                           min_iterations=2 if row.stop_after == "start" else row.min_iterations,
+                           max_iterations=2 if row.stop_after == "start" else row.max_iterations)
     rec.set(ours_sps=r["sps"], ours_iteration_s=r["iteration_s"],
             ours_iteration_s_spread=r["iteration_s_spread"], ours_compile_s=r["compile_s"],
             ours_init_s=r["init_s"],
@@ -400,7 +401,7 @@ def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) ->
     _log(f"ours {row.name}: {r['sps']:,.0f} steps/s, compile {r['compile_s']:.1f} s, "
          f"first iteration {r['first_done'] - launched:.1f} s after launch"
          + (" (raw measured first)" if row.raw_first else ""))
-    if row.start_only or row.rate_only:
+    if row.stop_after is not None:
         return
 
     def remaining() -> float:
@@ -729,7 +730,7 @@ def repeat_starts(row: Row, data: dict[str, Any], repeats: int, deadline: float,
         return {f: got[f"{kind}_{f}"] for f in fields[kind] if got.get(f"{kind}_{f}") is not None}
 
     runs = {k: [r] if (r := start(k, data)) else [] for k in kinds}
-    probe = dataclasses.replace(row, start_only=True, evaluate=False,  # Brax's worker evaluates
+    probe = dataclasses.replace(row, stop_after="start", evaluate=False,  # Brax's worker evaluates
                                 raw_first=False)  # a start-only worker measures the start
     errors: list[str] = []
     order = [(i, kind) for i in range(1, repeats) for kind in (kinds[::-1] if i % 2 else kinds)]
@@ -769,7 +770,7 @@ def reset_processes(row: Row, data: dict[str, Any], deadline: float, out_dir: Pa
             errors.append(f"reset processes: out of time budget before reset={mode}")
             break
         variant = dataclasses.replace(
-            row, rate_only=True, reset_variants=False, evaluate=False, raw_first=False,
+            row, stop_after="rate", reset_variants=False, evaluate=False, raw_first=False,
             config_changes={**(row.config_changes or {}), "reset": mode})
         got = _spawn("ours", variant, out_dir, min(row.ours_budget_s, left - 5), log,
                      cache=cache)

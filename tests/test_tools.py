@@ -307,7 +307,7 @@ def test_benchmark_start_repeats_alternate_and_report_medians(tmp_path, monkeypa
     def fake_run(cmd, env, **kwargs):
         kind = cmd[cmd.index("--worker") + 1]
         row = json.loads(cmd[cmd.index("--row") + 1])
-        order.append((kind, row["start_only"]))
+        order.append((kind, row["stop_after"] == "start"))
         result = {"errors": [], "raw_sps": 100.0, "raw_process": "own"} if kind == "raw" else {
             "errors": [], f"{kind}_first_iter_s": next(starts[kind]), f"{kind}_compile_s": 10.0}
         Path(cmd[cmd.index("--result") + 1]).write_text(json.dumps(result))
@@ -343,7 +343,7 @@ def test_benchmark_reset_processes_time_each_other_mode_in_a_worker_of_its_own(t
         kind = cmd[cmd.index("--worker") + 1]
         row = json.loads(cmd[cmd.index("--row") + 1])
         mode = (row["config_changes"] or {}).get("reset", "cached")
-        spawned.append((kind, mode, row["rate_only"], row["reset_variants"]))
+        spawned.append((kind, mode, row["stop_after"] == "rate", row["reset_variants"]))
         rates = {"cached": 90.0, "random": 120.0, "rollout": 100.0}
         result = {"errors": [], "raw_sps": 200.0, "raw_process": "own"} if kind == "raw" else {
             "errors": [], "ours_sps": rates[mode], "ours_compile_s": 10.0,
@@ -428,7 +428,7 @@ def test_benchmark_raw_first_times_raw_before_ours_and_drops_the_start(tmp_path,
     # A rate-only worker (--reset-processes) trains, records its rate and stops.
     order.clear()
     rec_rate = benchmark._Recorder(str(tmp_path / "result3.json"))
-    benchmark.worker_ours(dataclasses.replace(row, rate_only=True, raw_first=False,
+    benchmark.worker_ours(dataclasses.replace(row, stop_after="rate", raw_first=False,
                                               sgd_breakdown=True),
                           rec_rate, launched, benchmark._now() + 120.0)
     assert order == ["ours"] and rec_rate.data["ours_sps"] == 1.0
