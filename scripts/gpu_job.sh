@@ -71,20 +71,53 @@ set_flags() {  # `set_flags "F=V,G=W"` -> the array sets=(--set F=V --set G=W)
     for f in "${fields[@]}"; do sets+=(--set "$f"); done
 }
 
-# `env_variants NAME KIND "V1;V2;..."`: benchmark.py --no-brax on the ab rows once per variant,
-# each in its own process environment: KIND xla, a variant is one XLA_FLAGS value; KIND vars,
-# a space-separated list of VAR=VALUE ('-': nothing set). Writes out/NAME_<i>.
-env_variants() {
-    local name=$1 kind=$2 i=0 variant variants assignments
-    IFS=';' read -ra variants <<< "$3"
+# `each_variant NAME "V1;V2;..." FUNC`: `FUNC VARIANT out/NAME_<i>` once per variant, in
+# order, each exit status noted in the job log as NAME_<i>.
+each_variant() {
+    local name=$1 fn=$3 i=0 variant variants
+    IFS=';' read -ra variants <<< "$2"
     for variant in "${variants[@]}"; do
-        [ "$variant" = "-" ] && variant=""
-        if [ "$kind" = xla ]; then assignments=("XLA_FLAGS=$variant")
-        else read -ra assignments <<< "$variant"; fi
-        env "${assignments[@]}" $py scripts/benchmark.py --gpu --no-merge --no-brax \
-            --out "out/${name}_$i" --rows "$ab_rows" $ab_args > "out/${name}_$i.log" 2>&1
+        "$fn" "$variant" "out/${name}_$i"
         echo "${name}_$i: '$variant' rc=$?" >> out/job.log; i=$((i + 1))
     done
+}
+
+# One variant of each job that has them (`FUNC VARIANT OUT`; OUT is the variant's folder, and
+# OUT.log its log).
+ab_bench() {  # `ab_bench OUT env VAR=VALUE...`: benchmark.py --no-brax on the ab rows, ab args
+    "${@:2}" $py scripts/benchmark.py --gpu --no-merge --no-brax --out "$1" \
+        --rows "$ab_rows" "${sets[@]}" $ab_args > "$1.log" 2>&1
+}
+ab_one() {  # VARIANT: FIELD=VALUE,... for --set
+    set_flags "$1"; local record="" rc
+    if [ -n "${AB_AUTOTUNE:-}" ]; then
+        mkdir -p "$2/autotune"
+        record=" --xla_gpu_per_fusion_autotune_cache_dir=$WORK/$2/autotune"
+        record+=" --xla_dump_to=$WORK/$2/hlo --xla_dump_hlo_module_re=^jit_run\$"
+    fi
+    ab_bench "$2" env "XLA_FLAGS=${XLA_FLAGS:-}$record"; rc=$?
+    [ -d "$2/hlo" ] && find "$2/hlo" -type f ! -name '*after_optimizations.txt' -delete
+    return $rc
+}
+xla_one() {  # VARIANT: one XLA_FLAGS value ('-': none)
+    sets=(); local flags=$1; [ "$flags" = "-" ] && flags=""
+    ab_bench "$2" env "XLA_FLAGS=$flags"
+}
+envab_one() {  # VARIANT: space-separated VAR=VALUE ('-': none)
+    sets=(); local assignments=()
+    [ "$1" != "-" ] && read -ra assignments <<< "$1"
+    ab_bench "$2" env "${assignments[@]}"
+}
+profile_one() {  # VARIANT: FIELD=VALUE,... for --set, optionally '|XLA_FLAGS' after it
+    set_flags "${1%%|*}"; local flags=() rc
+    [ "$1" != "${1#*|}" ] && flags=("--xla-flags=${1#*|}")
+    $py scripts/profile_step.py --preset brax_ant "${sets[@]}" "${flags[@]}" \
+        --out "$2" > "$2.log" 2>&1; rc=$?
+    rm -rf "$2/trace"; return $rc
+}
+placement_one() {  # VARIANT: bench_placement.py's arguments
+    local pargs; read -ra pargs <<< "$1"
+    $py scripts/bench_placement.py "${pargs[@]}" --out "$2.json" > "$2.log" 2>&1
 }
 
 run_jobs() {
@@ -118,41 +151,11 @@ mujoco.__version__)" >> out/job.log 2>&1
                 } 2>> out/warm.txt
                 tail -n 1 "out/train_$start.log" >> out/warm.txt
             done ;;
-        ab) i=0; IFS=';' read -ra variants <<< "${AB_SETS:-gae_unroll=1;gae_unroll=5;gae_unroll=5,sgd_unroll=4}"
-            for variant in "${variants[@]}"; do
-                set_flags "$variant"
-                record=""
-                if [ -n "${AB_AUTOTUNE:-}" ]; then
-                    mkdir -p "out/ab_$i/autotune"
-                    record=" --xla_gpu_per_fusion_autotune_cache_dir=$WORK/out/ab_$i/autotune"
-                    record+=" --xla_dump_to=$WORK/out/ab_$i/hlo --xla_dump_hlo_module_re=^jit_run\$"
-                fi
-                XLA_FLAGS="${XLA_FLAGS:-}$record" \
-                $py scripts/benchmark.py --gpu --no-merge --no-brax --out "out/ab_$i" \
-                    --rows "$ab_rows" "${sets[@]}" $ab_args \
-                    > "out/ab_$i.log" 2>&1
-                echo "ab_$i: $variant rc=$?" >> out/job.log
-                [ -d "out/ab_$i/hlo" ] && find "out/ab_$i/hlo" -type f ! -name '*after_optimizations.txt' -delete
-                i=$((i + 1))
-            done ;;
-        profile) i=0; IFS=';' read -ra variants <<< "${PROFILE_SETS:-backend=mjx;backend=generalized}"
-            for variant in "${variants[@]}"; do
-                set_flags "${variant%%|*}"; flags=()
-                [ "$variant" != "${variant#*|}" ] && flags=("--xla-flags=${variant#*|}")
-                $py scripts/profile_step.py --preset brax_ant "${sets[@]}" "${flags[@]}" \
-                    --out "out/profile_$i" > "out/profile_$i.log" 2>&1
-                echo "profile_$i: $variant rc=$?" >> out/job.log
-                rm -rf "out/profile_$i/trace"; i=$((i + 1))
-            done ;;
-        xla) env_variants xla xla "${AB_XLA:--;--xla_gpu_autotune_level=0;--xla_gpu_enable_triton_gemm=false;--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL}" ;;
-        envab) env_variants envab vars "${AB_ENV:--;XLA_PYTHON_CLIENT_PREALLOCATE=false;XLA_PYTHON_CLIENT_ALLOCATOR=platform}" ;;
-        placement) i=0; IFS=';' read -ra variants <<< "${PLACEMENT_ARGS:---train brax_ant}"
-            for variant in "${variants[@]}"; do
-                read -ra pargs <<< "$variant"
-                $py scripts/bench_placement.py "${pargs[@]}" --out "out/placement_$i.json" \
-                    > "out/placement_$i.log" 2>&1
-                echo "placement_$i: '$variant' rc=$?" >> out/job.log; i=$((i + 1))
-            done ;;
+        ab) each_variant ab "${AB_SETS:-gae_unroll=1;gae_unroll=5;gae_unroll=5,sgd_unroll=4}" ab_one ;;
+        profile) each_variant profile "${PROFILE_SETS:-backend=mjx;backend=generalized}" profile_one ;;
+        xla) each_variant xla "${AB_XLA:--;--xla_gpu_autotune_level=0;--xla_gpu_enable_triton_gemm=false;--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL}" xla_one ;;
+        envab) each_variant envab "${AB_ENV:--;XLA_PYTHON_CLIENT_PREALLOCATE=false;XLA_PYTHON_CLIENT_ALLOCATOR=platform}" envab_one ;;
+        placement) each_variant placement "${PLACEMENT_ARGS:---train brax_ant}" placement_one ;;
         startup) for backend in generalized mjx; do
                 $py scripts/bench_startup.py --preset brax_ant --set backend=$backend \
                     ${STARTUP_PARTS:+--parts "$STARTUP_PARTS"} \
