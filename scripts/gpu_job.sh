@@ -27,6 +27,11 @@
 #              arguments; default "--train brax_ant"): whether the raw env step's rate follows
 #              what else lies in device memory (spacers, batch sizes, a train state held):
 #              out/placement_<i>.json
+#   train      ppo-jax-train (python -m ppo_jax.cli) once per variant of TRAIN_ARGS (split by ';',
+#              each its arguments; default "--preset brax_ant --total-steps 50000000
+#              --eval-every 10 --eval-episodes 64 --log-every 10"), e.g. a learning check of a
+#              config field beside the preset as it is: out/train_<i> (the run folder, its
+#              checkpoints removed) and out/train_<i>.log
 #   startup    bench_startup.py on brax_ant, generalized and mjx: where the start goes
 #              (STARTUP_PARTS: its --parts, default its own; e.g. "fused,collect,learn,halves"
 #              for whether the two halves compiled side by side would shorten the start)
@@ -119,6 +124,11 @@ placement_one() {  # VARIANT: bench_placement.py's arguments
     local pargs; read -ra pargs <<< "$1"
     $py scripts/bench_placement.py "${pargs[@]}" --out "$2.json" > "$2.log" 2>&1
 }
+train_one() {  # VARIANT: ppo-jax-train's arguments
+    local targs rc; read -ra targs <<< "$1"
+    $py -m ppo_jax.cli "${targs[@]}" --out "$2" > "$2.log" 2>&1; rc=$?
+    rm -rf "$2/checkpoints"; return $rc
+}
 
 run_jobs() {
     cd "$WORK" || exit 1
@@ -156,6 +166,7 @@ mujoco.__version__)" >> out/job.log 2>&1
         xla) each_variant xla "${AB_XLA:--;--xla_gpu_autotune_level=0;--xla_gpu_enable_triton_gemm=false;--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL}" xla_one ;;
         envab) each_variant envab "${AB_ENV:--;XLA_PYTHON_CLIENT_PREALLOCATE=false;XLA_PYTHON_CLIENT_ALLOCATOR=platform}" envab_one ;;
         placement) each_variant placement "${PLACEMENT_ARGS:---train brax_ant}" placement_one ;;
+        train) each_variant train "${TRAIN_ARGS:---preset brax_ant --total-steps 50000000 --eval-every 10 --eval-episodes 64 --log-every 10}" train_one ;;
         startup) for backend in generalized mjx; do
                 $py scripts/bench_startup.py --preset brax_ant --set backend=$backend \
                     ${STARTUP_PARTS:+--parts "$STARTUP_PARTS"} \
@@ -181,7 +192,7 @@ start)
         > out/job.log
     export JOBS T1_TASKS T1_ARGS BENCH_ROWS BENCH_BUDGET BENCH_ARGS SOLVER_ARGS AB_SETS AB_XLA \
         AB_ROWS AB_ARGS AB_AUTOTUNE AB_ENV PROFILE_SETS STARTUP_PARTS \
-        PLACEMENT_ARGS
+        PLACEMENT_ARGS TRAIN_ARGS
     setsid nohup bash "$WORK/scripts/gpu_job.sh" run 0 < /dev/null > out/driver.log 2>&1 &
     wait_job; pack ;;
 poll) wait_job; pack ;;
