@@ -12,7 +12,9 @@ compiled raw program, in one process:
 2. at each of `--num-envs` (for how the rate per env scales with the batch: mjx Ant's state
    is about 12 KB an env, 47 MiB at 4,096 envs, near an H100's 50 MB L2 cache);
 3. with `--train PRESET`: after training PRESET for a few iterations, once with the train
-   state still held and once after it was deleted.
+   state still held, after it was deleted (`--after-repeats` times, `--after-gap-s` apart),
+   and once more after the update step itself was dropped with JAX's caches
+   (`jax.clear_caches()`: its executable and what that holds on the device go).
 
 Each measurement records the host's CPU seconds per wall second while timing and the
 process's threads, and the GPU's clocks, power draw, temperature and active clock-throttle
@@ -204,6 +206,12 @@ def main(argv: list[str] | None = None) -> int:
                 time.sleep(args.after_gap_s)
             record("train", {"what": "raw, train state deleted", **rate(base),
                              "idle_s_before": args.after_gap_s if i else 0.0})
+        # Whatever the update step's executable holds on the device (its kernels, command
+        # buffers, autotuning) goes with it: does the raw rate come back?
+        del step
+        jax.clear_caches()
+        gc.collect()
+        record("train", {"what": "raw, update step and JAX's caches dropped", **rate(base)})
     return 0
 
 

@@ -931,7 +931,7 @@ def test_bench_placement_times_the_raw_step_in_each_part_and_refuses_bad_input(t
     assert [e["num_envs"] for e in data["num_envs"]] == [8]
     assert [e["what"] for e in data["train"]] == [
         "trained", "raw, train state held", "raw, train state deleted",
-        "raw, train state deleted"]
+        "raw, train state deleted", "raw, update step and JAX's caches dropped"]
     assert data["train"][0]["reset"] == "cached"
     rates = [e["sps"] for part in ("spacers", "num_envs") for e in data[part]]
     rates += [e["sps"] for e in data["train"][1:]]
