@@ -443,7 +443,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # gae_unroll=5 (a speed knob: the same advantages) unrolls each 5-step segment's GAE
     # scan whole: on an H100 (mjx, 2026-12-15) the SGD phase took 98.9 ms per iteration
     # against 121.5 ms with 1, ours 861k steps/s against 812k, compile 18.7 s against 17.4
-    # (benchmarks/gae_unroll_ab_h100.json). Not measured for the other presets.
+    # (benchmarks/gae_unroll_ab_h100.json). brax_humanoid: below; not measured for the others.
     "brax_ant": dict(
         **_BRAX_COMMON,
         gae_segment_length=5, gae_unroll=5,
@@ -460,9 +460,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     ),
     # Humanoid: 2048 envs, batch 1024, 32 minibatches, unroll 10, 8 epochs, gamma 0.97,
     # entropy 1e-3, reward scaling 0.1: 1024*32/2048 = 16 unrolls of 10 -> 160 steps.
+    # gae_unroll=10 unrolls each segment's GAE scan whole, as brax_ant does: on an H100
+    # (mjx, 4096 envs x 80 steps, 2026-12-23) an iteration took 618.8 ms against 682.7 ms
+    # with 1, ours 529.5k steps/s against 480.0k, compile 24.0 s against 31.6 s, one
+    # process each (benchmarks/gae_unroll_humanoid_ab_h100_2026-12-23.json).
     "brax_humanoid": dict(
         **_BRAX_COMMON,
-        gae_segment_length=10,
+        gae_segment_length=10, gae_unroll=10,
         env="brax/humanoid", num_envs=2048, unroll_length=160, num_epochs=8,
         total_steps=50_000_000, gamma=0.97, entropy_coef=1e-3, reward_scaling=0.1,
     ),
