@@ -89,29 +89,30 @@ each_variant() {
 
 # One variant of each job that has them (`FUNC VARIANT OUT`; OUT is the variant's folder, and
 # OUT.log its log).
-ab_bench() {  # `ab_bench OUT env VAR=VALUE...`: benchmark.py --no-brax on the ab rows, ab args
-    "${@:2}" $py scripts/benchmark.py --gpu --no-merge --no-brax --out "$1" \
+ab_bench() {  # `ab_bench OUT "F=V,..." env VAR=VALUE...`: benchmark.py --no-brax on the ab
+    set_flags "$2"  # rows with the ab args, those --set changes and that environment
+    "${@:3}" $py scripts/benchmark.py --gpu --no-merge --no-brax --out "$1" \
         --rows "$ab_rows" "${sets[@]}" $ab_args > "$1.log" 2>&1
 }
 ab_one() {  # VARIANT: FIELD=VALUE,... for --set
-    set_flags "$1"; local record="" rc
+    local record="" rc
     if [ -n "${AB_AUTOTUNE:-}" ]; then
         mkdir -p "$2/autotune"
         record=" --xla_gpu_per_fusion_autotune_cache_dir=$WORK/$2/autotune"
         record+=" --xla_dump_to=$WORK/$2/hlo --xla_dump_hlo_module_re=^jit_run\$"
     fi
-    ab_bench "$2" env "XLA_FLAGS=${XLA_FLAGS:-}$record"; rc=$?
+    ab_bench "$2" "$1" env "XLA_FLAGS=${XLA_FLAGS:-}$record"; rc=$?
     [ -d "$2/hlo" ] && find "$2/hlo" -type f ! -name '*after_optimizations.txt' -delete
     return $rc
 }
 xla_one() {  # VARIANT: one XLA_FLAGS value ('-': none)
-    sets=(); local flags=$1; [ "$flags" = "-" ] && flags=""
-    ab_bench "$2" env "XLA_FLAGS=$flags"
+    local flags=$1; [ "$flags" = "-" ] && flags=""
+    ab_bench "$2" "" env "XLA_FLAGS=$flags"
 }
 envab_one() {  # VARIANT: space-separated VAR=VALUE ('-': none)
-    sets=(); local assignments=()
+    local assignments=()
     [ "$1" != "-" ] && read -ra assignments <<< "$1"
-    ab_bench "$2" env "${assignments[@]}"
+    ab_bench "$2" "" env "${assignments[@]}"
 }
 profile_one() {  # VARIANT: FIELD=VALUE,... for --set, optionally '|XLA_FLAGS' after it
     set_flags "${1%%|*}"; local flags=() rc
