@@ -14,7 +14,9 @@ compiled raw program, in one process:
 3. with `--train PRESET`: after training PRESET for a few iterations, once with the train
    state still held, after it was deleted (`--after-repeats` times, `--after-gap-s` apart),
    and once more after the update step itself was dropped with JAX's caches
-   (`jax.clear_caches()`: its executable and what that holds on the device go).
+   (`jax.clear_caches()`: its executable and what that holds on the device go). brax_ant
+   trains with `reset="random"` on mjx (its preset there since 2026-12-23): add
+   `--set reset=cached` for the cached runs this script was written for.
 
 Each measurement records the host's CPU seconds per wall second while timing and the
 process's threads, and the GPU's clocks, power draw, temperature and active clock-throttle

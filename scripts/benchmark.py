@@ -13,8 +13,8 @@ For every row (env, backend, num_envs) it measures, on the same device and in on
    whole iterations, and the time from the worker process's launch to its first iteration
    (with the end of each piece of the start in `ours_start_marks`: the worker's code began,
    the step built, init done, the step lowered, compiled, its first iteration); where
-   asked, the same with `reset="cached"`, the SGD phase alone (`ppo_update` on a batch of
-   the same shape) and an evaluation; with `--raw-first` the raw rate before ours too;
+   asked, the same with the preset's other reset modes, the SGD phase alone (`ppo_update`
+   on a batch of the same shape) and an evaluation; with `--raw-first` the raw rate before ours too;
 3. Brax: `brax.training.agents.ppo.train` with the same env, backend, num_envs and the same
    transitions, minibatches and epochs per update (see PRESETS in ppo_jax.config for how
    our unroll relates to Brax's unroll and batch size); its steps per second and compile
@@ -69,7 +69,7 @@ class Row:
     num_minibatches: int | None = None  # default: the preset's
     num_epochs: int | None = None       # default: the preset's
     evaluate: bool = False
-    reset_variants: bool = False  # also time ours with reset="cached"
+    reset_variants: bool = False  # also time ours with the other reset modes
     sgd_breakdown: bool = True    # also time the SGD phase alone
     target_s: float = 5.0         # time spent on the timed iterations of each trainer
     min_iterations: int = 3
@@ -153,11 +153,11 @@ def _log(message: str) -> None:
 
 def _ppo_settings(row: Row) -> dict[str, Any]:
     """The preset's fields with this row's shape (our field names)."""
-    from ppo_jax.config import PRESETS
+    from ppo_jax.config import preset_fields
 
-    settings = dict(PRESETS[row.preset])
-    settings.update(env=f"brax/{row.env}", backend=row.backend, num_envs=row.num_envs,
-                    unroll_length=row.unroll_length, episode_length=row.episode_length)
+    settings = preset_fields(row.preset, env=f"brax/{row.env}", backend=row.backend,
+                             num_envs=row.num_envs, unroll_length=row.unroll_length,
+                             episode_length=row.episode_length)
     if settings.get("gae_segment_length"):  # the preset's segments are Brax's unrolls
         settings["gae_segment_length"] = row.brax_unroll_length
     if row.num_minibatches is not None:

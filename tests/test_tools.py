@@ -494,6 +494,10 @@ def test_benchmark_set_changes_the_preset_in_a_row_of_its_own(tmp_path, monkeypa
                            "--set", "reset=rollout"]) == 0
     config = benchmark._ours_config(seen[0])
     assert (config.gae_unroll, config.reset) == (5, "rollout")
+    # Without --set a row takes the preset's fields for its backend (brax_ant: random on mjx).
+    resets = {(r.env, r.backend): benchmark._ours_config(r).reset for r in benchmark.GPU_ROWS
+              if r.env == "ant"}
+    assert resets == {("ant", "mjx"): "random", ("ant", "generalized"): "cached"}, resets
     # The row travels to the worker as JSON and comes back whole.
     row = benchmark.Row(**json.loads(json.dumps(dataclasses.asdict(seen[0]))))
     assert benchmark._ours_config(row) == config

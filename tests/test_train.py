@@ -406,6 +406,22 @@ def test_make_config_presets():
         ppo_jax.make_config("paper", gamma=1.5)
 
 
+def test_a_preset_takes_its_backend_s_fields_under_the_caller_s():
+    from ppo_jax import cli
+
+    assert ppo_jax.make_config("brax_ant").reset == "cached"
+    assert ppo_jax.make_config("brax_ant", backend="generalized").reset == "cached"
+    assert ppo_jax.make_config("brax_ant", backend="mjx").reset == "random"
+    assert ppo_jax.make_config("brax_ant", env="brax/ant?backend=mjx").reset == "random"
+    assert ppo_jax.make_config("brax_ant", backend="mjx", reset="cached").reset == "cached"
+    assert ppo_jax.make_config("brax_humanoid", backend="mjx").reset == "cached"
+    parse = cli.build_parser().parse_args
+    for argv, reset in ((["--backend", "mjx"], "random"), (["--env", "brax/ant?backend=mjx"],
+                        "random"), (["--backend", "mjx", "--reset", "rollout"], "rollout")):
+        flags = vars(parse(["--preset", "brax_ant", *argv]))
+        assert ppo_jax.make_config(flags.pop("preset"), **flags).reset == reset, argv
+
+
 def test_unknown_env_raises_at_init_and_make_env():
     config = _config(env="no_such_env")  # a name is only checked when the env is built
     with pytest.raises(ValueError, match="env"):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import urllib.parse
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
@@ -411,8 +412,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     ),
     # Brax tasks: Brax's PPO as brax.training.agents.ppo (0.14.2) runs it, so that a
     # brax_* preset learns like Brax's trainer. That includes Brax's cached resets
-    # (reset="cached"), its advantages recomputed per minibatch from the current value net
-    # over unroll-length segments (gae_segment_length = Brax's unroll_length,
+    # (reset="cached"; brax_ant on mjx: "random", PRESET_BACKEND_FIELDS below), its
+    # advantages recomputed per minibatch from the current value net over unroll-length
+    # segments (gae_segment_length = Brax's unroll_length,
     # recompute_advantages), its normaliser order (obs_stats_update="before") and no
     # observation clip (obs_clip=1e6). With all four, ours matched Brax's eval return at
     # equal steps on CPU-scale generalized Ant (2 seeds, benchmarks/RESULTS.md, "Learning
@@ -443,7 +445,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # gae_unroll=5 (a speed knob: the same advantages) unrolls each 5-step segment's GAE
     # scan whole: on an H100 (mjx, 2026-12-15) the SGD phase took 98.9 ms per iteration
     # against 121.5 ms with 1, ours 861k steps/s against 812k, compile 18.7 s against 17.4
-    # (benchmarks/gae_unroll_ab_h100.json). brax_humanoid: below; not measured for the others.
+    # (benchmarks/gae_unroll_ab_h100.json). brax_humanoid and brax_halfcheetah: below; not measured
+    # for the others.
     "brax_ant": dict(
         **_BRAX_COMMON,
         gae_segment_length=5, gae_unroll=5,
@@ -452,9 +455,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     ),
     # HalfCheetah: 2048 envs, batch 512, 32 minibatches, unroll 20, 8 epochs, gamma 0.95,
     # entropy 1e-3, reward scaling 1: 512*32/2048 = 8 unrolls of 20 -> 160 steps.
+    # gae_unroll=20 unrolls each segment's GAE scan whole: on an H100 (mjx, 4096 envs x 80
+    # steps, 2026-12-23) ours trained at 151.5k steps/s against 133.7k with 1 (0.90 and 0.79
+    # of the raw step's 168k), compile 29.7 s against 26.0 s, one process each
+    # (benchmarks/gae_unroll_halfcheetah_ab_h100_2026-12-23.json).
     "brax_halfcheetah": dict(
         **_BRAX_COMMON,
-        gae_segment_length=20,
+        gae_segment_length=20, gae_unroll=20,
         env="brax/halfcheetah", num_envs=2048, unroll_length=160, num_epochs=8,
         total_steps=50_000_000, gamma=0.95, entropy_coef=1e-3, reward_scaling=1.0,
     ),
@@ -500,17 +507,50 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+# A preset's fields that depend on the run's physics backend: {preset: {backend: fields}},
+# over the preset's own fields and under any field the caller sets.
+PRESET_BACKEND_FIELDS: dict[str, dict[str, dict[str, Any]]] = {
+    # mjx Ant trains faster with a fresh start every episode than with Brax's cached starts,
+    # and learns as well: in a fresh process of its own each, on two H100 hosts, random at
+    # 1.03M steps/s (2026-12-22, 2 processes; 2026-12-23, 1) against cached at 0.86-0.90M
+    # (3 processes); 50M steps of one seed reached a best eval of 3,584 with random
+    # (2026-12-23) and 3,534 with cached (2026-12-13), where Brax's own PPO reaches 3,561
+    # (benchmarks/RESULTS.md, "Random resets on mjx Ant"). On generalized random is the
+    # slowest mode (715k against 760k cached, H100, 2026-12-22), so that keeps cached.
+    "brax_ant": {"mjx": dict(reset="random")},
+}
+
+
+def _backend_of(values: dict[str, Any]) -> str | None:
+    """The backend a run of these fields uses: its `backend`, else its env name's
+    `?backend=` option, else None (Brax's default)."""
+    if values.get("backend") is not None:
+        return values["backend"]
+    query = urllib.parse.parse_qs(str(values.get("env", "")).partition("?")[2])
+    return query.get("backend", [None])[-1]
+
+
+def preset_fields(preset: str, **overrides: Any) -> dict[str, Any]:
+    """A preset's fields for a run with `overrides` (its backend picks the preset's
+    `PRESET_BACKEND_FIELDS`), the overrides applied on top; not validated.
+
+    Raises:
+      ValueError: for an unknown preset.
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"preset: unknown preset {preset!r}; choose one of: "
+                         f"{', '.join(sorted(PRESETS))}")
+    values = {**PRESETS[preset], **overrides}
+    by_backend = PRESET_BACKEND_FIELDS.get(preset, {})
+    return {**values, **by_backend.get(_backend_of(values), {}), **overrides}
+
+
 def make_config(preset: str | None = None, **overrides: Any) -> PPOConfig:
-    """Build a validated config from a preset and field overrides.
+    """Build a validated config from a preset (its fields for the run's backend; see
+    `PRESET_BACKEND_FIELDS`) and field overrides.
 
     Raises:
       ValueError: for an unknown preset or field, or an invalid value.
     """
-    values: dict[str, Any] = {}
-    if preset is not None:
-        if preset not in PRESETS:
-            raise ValueError(f"preset: unknown preset {preset!r}; choose one of: "
-                             f"{', '.join(sorted(PRESETS))}")
-        values.update(PRESETS[preset])
-    values.update(overrides)
+    values = dict(overrides) if preset is None else preset_fields(preset, **overrides)
     return PPOConfig.from_dict(values)
