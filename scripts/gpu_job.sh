@@ -24,9 +24,9 @@
 #              process's environment ('-': none; default: none, no preallocation, the platform
 #              allocator), e.g. for whether the device allocator makes a process slow: out/envab_<i>
 #   placement  bench_placement.py once per variant of PLACEMENT_ARGS (split by ';', each its
-#              arguments; default "--train brax_ant"): whether the raw env step's rate follows
-#              what else lies in device memory (spacers, batch sizes, a train state held):
-#              out/placement_<i>.json
+#              arguments; default "--train brax_ant --set reset=cached"): whether the raw
+#              env step's rate follows what else lies in device memory (spacers, batch
+#              sizes, a train state held): out/placement_<i>.json
 #   train      ppo-jax-train (python -m ppo_jax.cli) once per variant of TRAIN_ARGS (split by ';',
 #              each its arguments; default "--preset brax_ant --total-steps 50000000
 #              --eval-every 10 --eval-episodes 64 --log-every 10"), e.g. a learning check of a
@@ -166,7 +166,7 @@ mujoco.__version__)" >> out/job.log 2>&1
         profile) each_variant profile "${PROFILE_SETS:-backend=mjx;backend=generalized}" profile_one ;;
         xla) each_variant xla "${AB_XLA:--;--xla_gpu_autotune_level=0;--xla_gpu_enable_triton_gemm=false;--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL}" xla_one ;;
         envab) each_variant envab "${AB_ENV:--;XLA_PYTHON_CLIENT_PREALLOCATE=false;XLA_PYTHON_CLIENT_ALLOCATOR=platform}" envab_one ;;
-        placement) each_variant placement "${PLACEMENT_ARGS:---train brax_ant}" placement_one ;;
+        placement) each_variant placement "${PLACEMENT_ARGS:---train brax_ant --set reset=cached}" placement_one ;;
         train) each_variant train "${TRAIN_ARGS:---preset brax_ant --total-steps 50000000 --eval-every 10 --eval-episodes 64 --log-every 10}" train_one ;;
         startup) for backend in generalized mjx; do
                 $py scripts/bench_startup.py --preset brax_ant --set backend=$backend \
