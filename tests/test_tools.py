@@ -342,7 +342,7 @@ def test_benchmark_reset_processes_time_each_other_mode_in_a_worker_of_its_own(t
     def fake_run(cmd, env, **kwargs):
         kind = cmd[cmd.index("--worker") + 1]
         row = json.loads(cmd[cmd.index("--row") + 1])
-        mode = (row["config_changes"] or {}).get("reset", "cached")
+        mode = benchmark._ours_config(benchmark.Row(**row)).reset  # the preset's, or --set's
         spawned.append((kind, mode, row["stop_after"] == "rate", row["reset_variants"]))
         rates = {"cached": 90.0, "random": 120.0, "rollout": 100.0}
         result = {"errors": [], "raw_sps": 200.0, "raw_process": "own"} if kind == "raw" else {
@@ -356,20 +356,21 @@ def test_benchmark_reset_processes_time_each_other_mode_in_a_worker_of_its_own(t
     out = tmp_path / "out"
     assert benchmark.main(["--rows", "ant/mjx", "--no-brax", "--reset-processes",
                            "--out", str(out), "--no-merge"]) == 0
-    assert spawned == [("raw", "cached", False, True), ("ours", "cached", False, False),
-                       ("ours", "random", True, False), ("ours", "rollout", True, False)]
+    # brax_ant's mode on mjx is random; the other two each get a worker.
+    assert spawned == [("raw", "random", False, True), ("ours", "random", False, False),
+                       ("ours", "rollout", True, False), ("ours", "cached", True, False)]
     row = json.loads((out / "results.json").read_text())[0]
-    assert (row["ours_sps"], row["ours_random_sps"], row["ours_rollout_sps"]) == (
-        90.0, 120.0, 100.0)
-    assert row["ours_random_over_raw"] == 0.6 and row["reset_variants_process"] == "own"
+    assert (row["ours_sps"], row["ours_cached_sps"], row["ours_rollout_sps"]) == (
+        120.0, 90.0, 100.0)
+    assert row["ours_cached_over_raw"] == 0.45 and row["reset_variants_process"] == "own"
     text = (out / "RESULTS.md").read_text()
     assert "the other reset modes each in a process of its own" in text
-    assert 'reset="random": ours/raw 0.60' in text
+    assert 'reset="cached": ours/raw 0.45' in text
     # Without the flag ours' worker times them after the preset's mode, in its process.
     spawned.clear()
     assert benchmark.main(["--rows", "ant/mjx", "--no-brax", "--out", str(out),
                            "--no-merge"]) == 0
-    assert spawned == [("raw", "cached", False, True), ("ours", "cached", False, True)]
+    assert spawned == [("raw", "random", False, True), ("ours", "random", False, True)]
 
 
 @pytest.mark.parametrize("ratio, note", [
