@@ -350,18 +350,27 @@ def test_unknown_reset_fields():
         environments.make_env("pendulum", reset_fields="some")
 
 
-def test_a_resume_may_change_reset_fields():
-    # The stored starts hold every field either way, so the train state's layout is the same.
+@pytest.mark.parametrize("backend", ["generalized", "mjx"])
+def test_stored_starts_hold_only_the_restarted_fields(backend):
+    # The cached and rollout modes store of each start only the leaves a reset restarts, so
+    # reset_fields sets the train state's layout and a resume may not change it.
     from ppo_jax import make_config, runner
 
     config = make_config(env="pendulum", reset="cached")
-    assert runner.config_differences(config, config.replace(reset_fields="all")) == []
-    assert runner.config_differences(config, config.replace(reset="random")) == [
-        "reset ('cached' in the run, 'random' now)"]
-    saved = jax.eval_shape(lambda: environments.make_env("brax/inverted_pendulum",
-                                                         reset="cached").reset(
-        jax.random.PRNGKey(0)))
-    given = jax.eval_shape(lambda: environments.make_env(
-        "brax/inverted_pendulum", reset="cached", reset_fields="all").reset(
-        jax.random.PRNGKey(0)))
-    assert jax.tree.structure(saved) == jax.tree.structure(given)
+    assert runner.config_differences(config, config.replace(reset_fields="all")) == [
+        "reset_fields ('needed' in the run, 'all' now)"]
+
+    def stored(mode, fields):
+        env = environments.make_env("brax/inverted_pendulum", backend=backend, reset=mode,
+                                    reset_fields=fields)
+        state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+        return env.env.restart_mask(), state.info.get("first_pipeline_state"), state
+
+    mask, needed, state = stored("cached", "needed")
+    leaves = jax.tree.leaves(state.pipeline_state)
+    assert 0 < sum(mask) < len(mask) == len(leaves)
+    assert [(x.shape, x.dtype) for x in needed] == [
+        (x.shape, x.dtype) for x, keep in zip(leaves, mask, strict=True) if keep]
+    assert len(stored("rollout", "needed")[1]) == sum(mask)
+    assert len(stored("cached", "all")[1]) == len(leaves)
+    assert stored("random", "needed")[1] is None

@@ -83,8 +83,9 @@ class PPOConfig:
     reset_fields: str = _field("needed", "which physics fields an auto-reset restarts: "
                                "'needed' only those later steps read (found by dead-code "
                                "elimination on the env step; the same observations, rewards "
-                               "and dones, fewer selects per step), 'all' every field of the "
-                               "pipeline state")
+                               "and dones, fewer selects per step, and the cached and "
+                               "rollout modes store only those fields of each start), 'all' "
+                               "every field of the pipeline state")
     nan_termination: bool = _field(True, "end an episode whose physics turns non-finite as "
                                    "terminated (counted in the metrics) instead of poisoning "
                                    "the batch")
@@ -511,7 +512,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 # over the preset's own fields and under any field the caller sets.
 PRESET_BACKEND_FIELDS: dict[str, dict[str, dict[str, Any]]] = {
     # mjx Ant trains faster with a fresh start every episode than with Brax's cached starts,
-    # and learns as well: in a fresh process of its own each, on two H100 hosts, random at
+    # and learns as well: in a fresh process of its own each, on H100s on two days, random at
     # 1.03M steps/s (2026-12-22, 2 processes; 2026-12-23, 1) against cached at 0.86-0.90M
     # (3 processes); 50M steps of one seed reached a best eval of 3,584 with random
     # (2026-12-23) and 3,534 with cached (2026-12-13), where Brax's own PPO reaches 3,561

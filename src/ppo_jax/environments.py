@@ -354,6 +354,9 @@ class AutoReset(Wrapper):
         values, which the next step recomputes without reading (observations, rewards and
         dones are those of "all"). For MJX Ant 10 of the 104 leaves: fewer selects a step.
       "all": every leaf, so `pipeline_state` after a reset is the start state itself.
+    The "cached" and "rollout" modes store of each start only the leaves it restarts
+    (`info["first_pipeline_state"]`, a list in leaf order), so `fields` sets the layout of
+    the env state.
     """
 
     MODES = ("random", "rollout", "cached")
@@ -389,6 +392,13 @@ class AutoReset(Wrapper):
         """Which leaves of `pipeline_state` (in `jax.tree.leaves` order) a reset restarts."""
         return self._mask(jax.eval_shape(self.env.reset, jax.random.PRNGKey(0)))
 
+    def _restarted(self, start: State) -> list[Any]:
+        """The leaves of `start.pipeline_state` that a reset restarts, in leaf order: what
+        the "cached" and "rollout" modes store of a start state (for MJX Ant 10 of 104
+        leaves with `fields="needed"`, so the state an env slot carries stays small)."""
+        leaves = jax.tree.leaves(start.pipeline_state)
+        return [x for x, keep in zip(leaves, self._mask(start), strict=True) if keep]
+
     def reset(self, rng: jax.Array) -> State:
         key, reset_key = jax.random.split(rng)
         state = self.env.reset(key)
@@ -396,7 +406,7 @@ class AutoReset(Wrapper):
         if self.mode != "cached":
             info["reset_key"] = reset_key
         if self.mode != "random":
-            info["first_pipeline_state"] = state.pipeline_state
+            info["first_pipeline_state"] = self._restarted(state)
             info["first_obs"] = state.obs
         return state.replace(info=info)
 
@@ -407,7 +417,7 @@ class AutoReset(Wrapper):
         next_key, key = jax.random.split(state.info["reset_key"])
         fresh = self.env.reset(key)
         return state.replace(info={**state.info, "reset_key": next_key,
-                                   "first_pipeline_state": fresh.pipeline_state,
+                                   "first_pipeline_state": self._restarted(fresh),
                                    "first_obs": fresh.obs})
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -418,14 +428,15 @@ class AutoReset(Wrapper):
         if self.mode == "random":
             next_key, key = jax.random.split(own["reset_key"])
             fresh = self.env.reset(key)
-            start_pipeline_state, start_obs = fresh.pipeline_state, fresh.obs
+            starts, start_obs = self._restarted(fresh), fresh.obs
             own["reset_key"] = next_key
         else:
-            start_pipeline_state, start_obs = own["first_pipeline_state"], own["first_obs"]
+            starts, start_obs = own["first_pipeline_state"], own["first_obs"]
         done = stepped.done > 0
         leaves, treedef = jax.tree.flatten(stepped.pipeline_state)
-        leaves = [jnp.where(done, start, x) if keep else x for x, start, keep in zip(
-            leaves, jax.tree.leaves(start_pipeline_state), self._mask(inner), strict=True)]
+        starts = iter(starts)  # one per restarted leaf, in leaf order
+        leaves = [jnp.where(done, next(starts), x) if keep else x
+                  for x, keep in zip(leaves, self._mask(inner), strict=True)]
         info = {**stepped.info, **own, "final_obs": stepped.obs,
                 "steps": jnp.where(done, 0, stepped.info["steps"])}
         return stepped.replace(pipeline_state=jax.tree.unflatten(treedef, leaves),
