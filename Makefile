@@ -4,6 +4,9 @@ PYTHON ?= python3
 VENV := .venv
 OUT ?= runs/pendulum
 STAMP := $(VENV)/.installed
+# `make test` runs the suite in this many processes (pytest-xdist): the suite is mostly
+# single-threaded XLA compiles, so two suit CI's 2-core machine. TEST_WORKERS=0: one process.
+TEST_WORKERS ?= 2
 
 .PHONY: setup train test lint
 
@@ -19,7 +22,7 @@ train: $(STAMP)
 	$(VENV)/bin/ppo-jax-train --preset pendulum --out $(OUT) $(ARGS)
 
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest $(ARGS)
+	$(VENV)/bin/python -m pytest -n $(TEST_WORKERS) $(ARGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src envs scripts tests
