@@ -211,13 +211,25 @@ def test_a_stop_asked_of_one_process_stops_both_at_the_same_iteration(tmp_path):
 
 
 AGREEMENT = textwrap.dedent("""
-    import json, sys
+    import json, sys, time
     import jax
     from ppo_jax import sharding
 
     sharding.maybe_initialize_distributed()
     me = jax.process_index()
-    agreed = sharding.Agreement()
+    agreed = sharding.Agreement(timeout_s=60)
+    if me == 1:  # a host that reads late: each blocking read starts 0.5 s after its write
+        client = agreed._client
+
+        class LateReader:
+            def __getattr__(self, name):
+                return getattr(client, name)
+
+            def blocking_key_value_get(self, *args):
+                time.sleep(0.5)
+                return client.blocking_key_value_get(*args)
+
+        agreed._client = LateReader()
     first = agreed(False, lag=0)  # as the runner's check after the compile
     # Process 1 raises its flag at check 3 only; every process hears of it one check later.
     answers = [agreed(me == 1 and check == 3) for check in range(1, 7)]
@@ -228,7 +240,9 @@ AGREEMENT = textwrap.dedent("""
 def test_an_agreement_gives_every_process_the_same_answer_one_check_later(tmp_path):
     launched = _launch("agreement", tmp_path / "agreement", 2, 1,
                        command=["-c", AGREEMENT])
-    results = _results(launched, timeout=120)
+    # Before keys were kept four checks, the late reader waited on a key process 0 had
+    # already deleted (and process 0 on the late reader's next key): both timed out.
+    results = _results(launched)
     assert [r["first"] for r in results] == [False, False]
     # Checks 1..6; the flag of check 3 is the answer at check 4 (and only there).
     assert [r["answers"] for r in results] == [[False, False, False, True, False, False]] * 2
@@ -269,3 +283,10 @@ def test_bad_coordinator_variables_are_one_line_errors(variables, message, monke
     assert cli.main(["--preset", "pendulum", "--out", str(tmp_path / "run")]) == 2
     assert capsys.readouterr().err.strip() == f"ppo-jax-train: error: {message}"
     assert not (tmp_path / "run").exists()
+
+
+def test_an_agreement_refuses_a_lag_it_keeps_no_keys_for():
+    from ppo_jax import sharding
+
+    with pytest.raises(ValueError, match="lag must be 0 or 1, got 2"):
+        sharding.Agreement()(False, lag=2)

@@ -123,8 +123,10 @@ class Agreement:
     run: the flag itself, at once.
 
     Every process makes its Agreements in the same order and calls each the same number of
-    times with the same lags (the keys are numbered by both); a key is deleted three checks
-    later, by when every process has read it."""
+    times with the same lags, 0 or 1 (the keys are numbered by both). A process deletes its
+    key four checks later: at check k it has read every process's key of check k-2, so each
+    other process is at check k-2 or later and may still be reading keys of check k-3, never
+    older ones. (Deleting at k-3 let a host that read late wait forever on a deleted key.)"""
 
     def __init__(self, timeout_s: float = 600.0):
         from jax._src import distributed
@@ -135,13 +137,15 @@ class Agreement:
         self._timeout_ms = int(timeout_s * 1000)
 
     def __call__(self, flag: bool, lag: int = 1) -> bool:
+        if lag not in (0, 1):
+            raise ValueError(f"agreement: lag must be 0 or 1, got {lag!r}")
         if self._client is None:  # one process: the flag itself
             return not all_processes(not flag)
         check, self._checks = self._checks, self._checks + 1
         me = jax.process_index()
         self._client.key_value_set(f"{self._prefix}/{check}/{me}", "1" if flag else "0")
-        if check >= 3:
-            self._client.key_value_delete(f"{self._prefix}/{check - 3}/{me}")
+        if check >= 4:
+            self._client.key_value_delete(f"{self._prefix}/{check - 4}/{me}")
         asked = check - lag
         if asked < 0:
             return False
