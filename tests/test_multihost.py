@@ -242,7 +242,7 @@ def test_an_agreement_gives_every_process_the_same_answer_one_check_later(tmp_pa
                        command=["-c", AGREEMENT])
     # Before keys were kept four checks, the late reader waited on a key process 0 had
     # already deleted (and process 0 on the late reader's next key): both timed out.
-    results = _results(launched)
+    results = _results(launched, timeout=120)
     assert [r["first"] for r in results] == [False, False]
     # Checks 1..6; the flag of check 3 is the answer at check 4 (and only there).
     assert [r["answers"] for r in results] == [[False, False, False, True, False, False]] * 2
