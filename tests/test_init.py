@@ -107,3 +107,61 @@ def test_network_precision_a_backend_refuses_is_a_one_line_error_naming_the_fiel
         networks.network_precision("policy_precision", "TF32_TF32_F32")
     assert "\n" not in str(err.value)
     assert networks.network_precision("value_precision", "F32_F32_F32") == "F32_F32_F32"
+
+
+def _dot_operand_types(hlo: str) -> list[str]:
+    """The element type of every dot_general's operands in a lowered module ('bf16', 'f32')."""
+    return [line.split("tensor<")[1].split(">")[0].split("x")[-1]
+            for line in hlo.splitlines() if "stablehlo.dot_general" in line]
+
+
+@pytest.mark.parametrize("std", ["fixed", "state"])
+def test_bfloat16_hidden_layers_keep_float32_parameters_outputs_and_gradients(std):
+    from ppo_jax.networks import GaussianPolicy, ValueNetwork
+    obs = jax.random.normal(jax.random.key(1), (64, 5))
+    value32, value16 = (ValueNetwork((32, 32), "silu", dtype=d) for d in ("float32", "bfloat16"))
+    policy16 = GaussianPolicy(2, (32, 32), std=std, dtype="bfloat16")
+    params = value32.init(jax.random.key(0), obs)
+    # The dtype changes the computation only: the same parameters from the same key.
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), params,
+                                     value16.init(jax.random.key(0), obs)))
+    assert {a.dtype for a in jax.tree.leaves(params)} == {jnp.dtype(jnp.float32)}
+    exact, rounded = value32.apply(params, obs), value16.apply(params, obs)
+    assert rounded.dtype == jnp.float32 and rounded.shape == (64,)
+    error = float(jnp.max(jnp.abs(exact - rounded)))
+    assert 0 < error < 0.05 * float(jnp.max(jnp.abs(exact))), error  # bfloat16: ~3 digits
+
+    def loss(p):
+        return jnp.mean(value16.apply(p, obs) ** 2)
+
+    grads = jax.grad(loss)(params)
+    assert {g.dtype for g in jax.tree.leaves(grads)} == {jnp.dtype(jnp.float32)}
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
+    # Hidden products in bfloat16 forward and backward; the output layer's in float32.
+    dots = _dot_operand_types(jax.jit(jax.grad(loss)).lower(params).as_text())
+    assert dots.count("bf16") == 5 and dots.count("f32") == 3, dots  # fwd 2+1, bwd 3+2
+    policy_params = policy16.init(jax.random.key(0), obs)
+    mean, log_std = policy16.apply(policy_params, obs)
+    assert mean.dtype == log_std.dtype == jnp.float32
+
+
+def test_network_dtype_is_checked_by_name_and_refuses_a_float32_algorithm():
+    with pytest.raises(ValueError, match="^value_dtype: got 'bf16'; choose one of: float32, "
+                       "bfloat16$"):
+        PPOConfig(value_dtype="bf16")
+    with pytest.raises(ValueError, match="^policy_precision: must be 'default' with "
+                       "policy_dtype='bfloat16'"):
+        PPOConfig(policy_dtype="bfloat16", policy_precision="TF32_TF32_F32")
+    networks = make_networks(PPOConfig(policy_dtype="bfloat16", value_dtype="bfloat16"), 1)
+    assert networks.policy.dtype == networks.value.dtype == "bfloat16"
+
+
+def test_training_with_bfloat16_networks_runs_and_starts_at_ratio_one():
+    from ppo_jax import init, make_update_step
+    config = PPOConfig(env="pendulum", num_envs=4, unroll_length=16, num_minibatches=2,
+                       num_epochs=2, policy_dtype="bfloat16", value_dtype="bfloat16")
+    state, metrics = make_update_step(config)(init(config, jax.random.key(0)))
+    assert np.isfinite(float(metrics["total_loss"]))
+    # The same bfloat16 policy collected the batch and scores it: the first ratio is 1.
+    assert abs(float(metrics["first_ratio"]) - 1) < 1e-6
+    assert {a.dtype for a in jax.tree.leaves(state.params)} == {jnp.dtype(jnp.float32)}

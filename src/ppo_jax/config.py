@@ -33,6 +33,8 @@ OBS_STATS_UPDATES = ("after", "before")
 MATMUL_PRECISIONS = ("default", "F32_F32_F32", "TF32_TF32_F32", "TF32_TF32_F32_X3",
                      "BF16_BF16_F32", "BF16_BF16_F32_X3", "BF16_BF16_F32_X6",
                      "BF16_BF16_F32_X9")
+# The networks' hidden layers' compute dtype (parameters stay float32).
+NETWORK_DTYPES = ("float32", "bfloat16")
 
 
 def _field(default: Any, help: str, **kwargs: Any) -> Any:
@@ -195,6 +197,12 @@ class PPOConfig:
         "stay float32. No effect on the CPU (float32 products there)")
     value_precision: str = _field(
         "default", "the value network's matrix products, as policy_precision")
+    policy_dtype: str = _field(
+        "float32", "the policy network's hidden layers compute in this dtype: 'float32' or "
+        "'bfloat16' (their inputs, products and activations, and the gradients through them; "
+        "the parameters, the optimizer and the output layer stay float32)")
+    value_dtype: str = _field(
+        "float32", "the value network's hidden layers' dtype, as policy_dtype")
     # Run.
     seed: int = _field(0, "random seed")
     devices: int | None = _field(None, "devices to spread the environments over; "
@@ -282,9 +290,15 @@ def validate(config: PPOConfig) -> None:
                           ("entropy_estimate", ENTROPY_ESTIMATES),
                           ("obs_stats_update", OBS_STATS_UPDATES),
                           ("policy_precision", MATMUL_PRECISIONS),
-                          ("value_precision", MATMUL_PRECISIONS)):
+                          ("value_precision", MATMUL_PRECISIONS),
+                          ("policy_dtype", NETWORK_DTYPES), ("value_dtype", NETWORK_DTYPES)):
         value = getattr(c, name)
         _check(value in choices, name, f"got {value!r}; choose one of: {', '.join(choices)}")
+    for net in ("policy", "value"):
+        _check(getattr(c, f"{net}_dtype") == "float32"
+               or getattr(c, f"{net}_precision") == "default", f"{net}_precision",
+               f"must be 'default' with {net}_dtype={getattr(c, f'{net}_dtype')!r} (the "
+               f"algorithms take float32 inputs), got {getattr(c, f'{net}_precision')!r}")
     _check(c.backend is None or c.backend in BACKENDS, "backend",
            f"got {c.backend!r}; choose one of: {', '.join(BACKENDS)}")
     _check(isinstance(c.env, str) and bool(c.env), "env", "must be a non-empty name")

@@ -80,6 +80,9 @@ class MLP(nn.Module):
     """Dense layers with an activation between them and a linear output layer.
 
     `out_bias`, when given, is the initial bias of the output layer (one value per output).
+    `dtype` is the hidden layers' compute dtype ("float32" or "bfloat16": their inputs,
+    products and activations; the parameters stay float32); the output layer computes in
+    float32 whatever it is, so the outputs are float32.
     """
 
     hidden: Sequence[int]
@@ -89,18 +92,20 @@ class MLP(nn.Module):
     kernel_init: str = "orthogonal"
     out_bias: tuple[float, ...] | None = None
     precision: str = "default"
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         act = ACTIVATIONS[self.activation]
         precision = None if self.precision == "default" else self.precision
+        dtype = jnp.dtype(self.dtype)
         for size in self.hidden:
             x = act(nn.Dense(size, kernel_init=_kernel_init(self.kernel_init, math.sqrt(2.0)),
-                             precision=precision)(x))
+                             precision=precision, dtype=dtype)(x))
         bias_init = (nn.initializers.zeros_init() if self.out_bias is None
                      else nn.initializers.constant(jnp.asarray(self.out_bias)))
         return nn.Dense(self.out_dim, kernel_init=_kernel_init(self.kernel_init, self.out_scale),
-                        bias_init=bias_init, precision=precision)(x)
+                        bias_init=bias_init, precision=precision, dtype=jnp.float32)(x)
 
 
 def softplus_inverse(y: float) -> float:
@@ -122,19 +127,20 @@ class GaussianPolicy(nn.Module):
     min_std: float = 0.001
     kernel_init: str = "orthogonal"
     precision: str = "default"
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         if self.std == "fixed":
             mean = MLP(self.hidden, self.action_dim, self.activation, 0.01,
-                       self.kernel_init, precision=self.precision)(obs)
+                       self.kernel_init, precision=self.precision, dtype=self.dtype)(obs)
             log_std = self.param("log_std", nn.initializers.constant(self.init_log_std),
                                  (self.action_dim,))
             return mean, log_std
         raw_start = softplus_inverse(math.exp(self.init_log_std) - self.min_std)
         out_bias = (0.0,) * self.action_dim + (raw_start,) * self.action_dim
         out = MLP(self.hidden, 2 * self.action_dim, self.activation, 0.01, self.kernel_init,
-                  out_bias, self.precision)(obs)
+                  out_bias, self.precision, self.dtype)(obs)
         mean, raw_std = jnp.split(out, 2, axis=-1)
         return mean, jnp.log(jax.nn.softplus(raw_std) + self.min_std)
 
@@ -146,11 +152,12 @@ class ValueNetwork(nn.Module):
     activation: str = "tanh"
     kernel_init: str = "orthogonal"
     precision: str = "default"
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
         return MLP(self.hidden, 1, self.activation, 1.0, self.kernel_init,
-                   precision=self.precision)(obs)[..., 0]
+                   precision=self.precision, dtype=self.dtype)(obs)[..., 0]
 
 
 class Params(NamedTuple):
@@ -209,7 +216,9 @@ def make_networks(config: Any, action_dim: int) -> Networks:
         policy=GaussianPolicy(action_dim, tuple(config.policy_hidden), config.activation,
                               config.init_log_std, config.policy_std, config.min_std,
                               config.kernel_init,
-                              network_precision("policy_precision", config.policy_precision)),
+                              network_precision("policy_precision", config.policy_precision),
+                              config.policy_dtype),
         value=ValueNetwork(tuple(config.value_hidden), config.activation, config.kernel_init,
-                           network_precision("value_precision", config.value_precision)),
+                           network_precision("value_precision", config.value_precision),
+                           config.value_dtype),
     )
