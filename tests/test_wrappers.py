@@ -374,3 +374,41 @@ def test_stored_starts_hold_only_the_restarted_fields(backend):
     assert len(stored("rollout", "needed")[1]) == sum(mask)
     assert len(stored("cached", "all")[1]) == len(leaves)
     assert stored("random", "needed")[1] is None
+
+
+def test_a_config_s_env_is_one_object_built_outside_any_trace():
+    from ppo_jax import PPOConfig
+    config = PPOConfig(env="pendulum", episode_length=41, reset="random")
+    env = environments.make_env_from_config(config)
+    # Fields the env does not depend on leave it the same object; its own fields do not.
+    assert environments.make_env_from_config(config.replace(learning_rate=1e-3)) is env
+    assert environments.make_env_from_config(config.replace(reset="cached")) is not env
+    assert environments.make_env_from_config(config, episode_length=42) is not env
+    # First built inside a trace, it holds no tracer: usable after the trace has ended.
+    inside = config.replace(episode_length=43)
+    jax.jit(lambda key: environments.make_env_from_config(inside).reset(key).obs)(
+        jax.random.PRNGKey(0))
+    built = environments.make_env_from_config(inside)
+    assert not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(vars(built)))
+    assert built.reset(jax.random.PRNGKey(1)).obs.shape == (3,)
+
+
+def test_the_update_step_reuses_init_s_trace_of_the_random_reset(monkeypatch):
+    from ppo_jax.envs.pendulum import Pendulum
+
+    from ppo_jax import PPOConfig, train
+    traces = []
+    reset = Pendulum.reset
+
+    def counted(self, rng):
+        traces.append(rng)
+        return reset(self, rng)
+
+    monkeypatch.setattr(Pendulum, "reset", counted)
+    # A time limit no other test uses: a fresh env, built with the counting reset.
+    config = PPOConfig(env="pendulum", episode_length=39, reset="random", num_envs=4,
+                       unroll_length=8, num_minibatches=2)
+    traced = train.init_program(config).trace(jax.random.key(0), None)
+    assert len(traces) == 1
+    train.make_update_step(config).trace(traced.out_info)
+    assert len(traces) == 1  # the step's per-step reset found init's trace in the cache

@@ -27,6 +27,7 @@ ends were time limits; termination is `done * (1 - truncation)`.
 from __future__ import annotations
 
 import contextlib
+import functools
 import threading
 import urllib.parse
 from collections.abc import Callable, Iterator
@@ -234,11 +235,37 @@ def make_base_env_from_config(config: Any) -> Env:
 
 
 def make_env_from_config(config: Any, **overrides: Any) -> Env:
+    """The env of a `PPOConfig` (its wrappers, time limit, reset mode), one object per
+    env-relevant set of fields and default device, shared by every caller in the process.
+
+    Sharing lets JAX's trace caches work across programs: the wrappers `jit` the inner
+    env's step and reset once per env object, so the update step's random resets reuse
+    init's trace of the reset, and the evaluator's step the update step's. The env is built
+    eagerly even inside a trace (`jax.ensure_compile_time_eval`), so it never holds a
+    tracer, and envs are immutable to their users."""
     kwargs = dict(backend=config.backend, episode_length=config.episode_length,
                   reset=config.reset, nan_termination=config.nan_termination,
                   solver_loop=config.solver_loop, reset_fields=config.reset_fields)
     kwargs.update(overrides)
-    return make_env(config.env, **kwargs)
+    return _shared_env(config.env, _registered_class(config.env),
+                       str(jax.config.jax_default_device), tuple(sorted(kwargs.items())))
+
+
+def _registered_class(name: str) -> Any:
+    """What the registry holds for `name` now (so that an env registered again under the
+    same name is built again), or None."""
+    base = name.split("?", 1)[0]
+    if base.startswith(BRAX_PREFIX):
+        from brax import envs as brax_envs
+        return getattr(brax_envs, "_envs", {}).get(base[len(BRAX_PREFIX):])
+    return own_envs.ENVS.get(base)
+
+
+@functools.lru_cache(maxsize=16)
+def _shared_env(name: str, registered: Any, default_device: str,
+                kwargs: tuple[tuple[str, Any], ...]) -> Env:
+    with jax.ensure_compile_time_eval():
+        return make_env(name, **dict(kwargs))
 
 
 def _as_float(x: Any) -> jax.Array:
@@ -371,10 +398,12 @@ class AutoReset(Wrapper):
         self.mode = mode
         self.fields = fields
         self._masks: dict[Any, tuple[bool, ...]] = {}
-        # The inner step under its own `jit`: the dead-code pass then finds its trace in
-        # JAX's cache (the step was traced for the same shapes just before) instead of
-        # tracing it again; XLA inlines the call.
+        # The inner step and reset under their own `jit`s: a later trace for the same
+        # shapes finds the first one in JAX's cache instead of tracing again (the dead-code
+        # pass reads the step's; the update step's random resets reuse init's trace of the
+        # reset, a few seconds of the start for an MJX env); XLA inlines the calls.
         self._step = jax.jit(env.step)
+        self._reset = jax.jit(env.reset)
 
     def _mask(self, inner: State) -> tuple[bool, ...]:
         """Which pipeline leaves a reset restarts, for the inner state's shapes (cached)."""
@@ -401,7 +430,7 @@ class AutoReset(Wrapper):
 
     def reset(self, rng: jax.Array) -> State:
         key, reset_key = jax.random.split(rng)
-        state = self.env.reset(key)
+        state = self._reset(key)
         info = {**state.info, "final_obs": state.obs}
         if self.mode != "cached":
             info["reset_key"] = reset_key
@@ -415,7 +444,7 @@ class AutoReset(Wrapper):
         if self.mode != "rollout":
             return state
         next_key, key = jax.random.split(state.info["reset_key"])
-        fresh = self.env.reset(key)
+        fresh = self._reset(key)
         return state.replace(info={**state.info, "reset_key": next_key,
                                    "first_pipeline_state": self._restarted(fresh),
                                    "first_obs": fresh.obs})
@@ -427,7 +456,7 @@ class AutoReset(Wrapper):
         stepped = self._step(inner, action)
         if self.mode == "random":
             next_key, key = jax.random.split(own["reset_key"])
-            fresh = self.env.reset(key)
+            fresh = self._reset(key)
             starts, start_obs = self._restarted(fresh), fresh.obs
             own["reset_key"] = next_key
         else:
