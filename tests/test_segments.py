@@ -85,6 +85,22 @@ def _loss_and_grads(params, minibatch, state, networks, config):
     return jax.grad(loss, has_aux=True)(params)
 
 
+def _trajectory_batch(seed, length, one_cut=True):
+    """A random batch that could have been collected: the next observation of a step is the
+    next step's observation unless the episode ended there, and (with `one_cut`) no segment
+    of `length` steps has two truncations before its last step."""
+    batch = _random_batch(seed)
+    truncations = batch.truncations.copy()
+    if one_cut:
+        for start in range(0, truncations.shape[0], length):
+            inside = truncations[start:start + length - 1]
+            inside[np.cumsum(inside, axis=0) > 1] = 0
+    ended = np.maximum(batch.terminations, truncations)[:-1, :, None] > 0
+    next_obs = batch.next_obs.copy()
+    next_obs[:-1] = np.where(ended, batch.next_obs[:-1], batch.obs[1:])
+    return batch._replace(truncations=truncations, next_obs=next_obs)
+
+
 @pytest.mark.parametrize("length", [4, None])
 def test_recomputed_loss_equals_stored_loss_while_the_value_params_are_unchanged(length):
     recompute = _config(gae_segment_length=length, recompute_advantages=True)
@@ -92,12 +108,13 @@ def test_recomputed_loss_equals_stored_loss_while_the_value_params_are_unchanged
     state = ppo_jax.init(recompute, jax.random.key(0))
     state = state.replace(obs_stats=ppo_jax.normalization.update(
         state.obs_stats, jnp.asarray(_random_batch(5).obs)))  # a non-trivial normalisation
-    batch = _random_batch(1)
+    k = length or _random_batch(1).rewards.shape[0]
+    batch = _trajectory_batch(1, k)
     networks = make_networks(recompute, batch.raw_actions.shape[-1])
     samples = train.minibatch_samples(state, batch, recompute, networks)
-    k = length or batch.rewards.shape[0]
     assert samples.obs.shape[:2] == (batch.rewards.size // k, k)  # whole segments
-    minibatch = jax.tree.map(lambda x: x[1:3], samples)  # two segments
+    minibatch = samples  # every segment: some are cut inside
+    assert float(jnp.sum(minibatch.segments.truncations[:, :-1])) > 0
     grads_r, metrics_r = _loss_and_grads(state.params, minibatch, state, networks, recompute)
     grads_s, metrics_s = _loss_and_grads(state.params, minibatch, state, networks, stored)
     for name in metrics_s:
@@ -113,20 +130,80 @@ def test_recomputed_loss_equals_stored_loss_while_the_value_params_are_unchanged
     _, metrics_kept = _loss_and_grads(moved, minibatch, state, networks, stored)
     assert abs(float(metrics_moved["value_loss"]) - float(metrics_kept["value_loss"])) > 1e-4
     fresh = train.minibatch_samples(state.replace(params=moved), batch, recompute, networks)
-    fresh = jax.tree.map(lambda x: x[1:3], fresh)
     values = networks.value.apply(other, fresh.obs)
-    next_values = networks.value.apply(other, fresh.segments.next_obs)
+    extra = networks.value.apply(other, fresh.segments.bootstrap_obs)
+    next_values = losses.segment_bootstrap_values(values, extra, minibatch.segments)
     advantages, returns = losses.recompute_targets(values, next_values, minibatch.segments,
                                                    state.hyper)
     np.testing.assert_allclose(advantages, fresh.advantages, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(returns, fresh.returns, rtol=1e-5, atol=1e-6)
 
 
+def test_every_step_bootstrap_recomputes_any_batch_as_a_fresh_gae():
+    # next observations unrelated to the next steps' and several cuts in a segment: only
+    # "every_step" recomputes these as GAE with the moved params would; "cuts" does not.
+    config = _config(gae_segment_length=4, recompute_advantages=True,
+                     recompute_bootstrap="every_step", clip_value=False)
+    state = ppo_jax.init(config, jax.random.key(0))
+    batch = _random_batch(3)
+    networks = make_networks(config, batch.raw_actions.shape[-1])
+    other = ppo_jax.init(config, jax.random.key(7)).params.value
+    fresh = train.minibatch_samples(state.replace(params=state.params._replace(value=other)),
+                                    batch, config, networks)
+    samples = train.minibatch_samples(state, batch, config, networks)
+    assert samples.segments.bootstrap_obs.shape == samples.obs.shape
+    results = {}
+    for mode in ("every_step", "cuts"):
+        mode_config = config.replace(recompute_bootstrap=mode)
+        mode_samples = train.minibatch_samples(state, batch, mode_config, networks)
+        moved = state.params._replace(value=other)
+        _, metrics = _loss_and_grads(moved, mode_samples, state, networks, mode_config)
+        results[mode] = metrics
+    stored = config.replace(recompute_advantages=False)
+    flat = train.minibatch_samples(state.replace(params=state.params._replace(value=other)),
+                                   batch, stored, networks)
+    _, expected = _loss_and_grads(state.params._replace(value=other), flat, state, networks,
+                                  stored)
+    for name in ("value_loss", "policy_loss", "total_loss"):
+        np.testing.assert_allclose(results["every_step"][name], expected[name], rtol=1e-5,
+                                   err_msg=name)
+    assert abs(float(results["cuts"]["value_loss"]) - float(expected["value_loss"])) > 1e-4
+    assert fresh.advantages.shape == samples.advantages.shape
+
+
+def test_segment_bootstrap_values_are_the_values_of_the_true_next_observations():
+    # One segment of 6 steps: terminated at 1 (its next value is multiplied by zero), cut at
+    # 2 and again at 4 (a time limit under 5 steps), not ended at 5, its last step.
+    obs = np.arange(6.0)[None, :, None]                     # s_t = t
+    next_obs = obs + 1.0
+    next_obs[0, 1], next_obs[0, 2], next_obs[0, 4] = 10.0, 20.0, 40.0  # final observations
+    terminations = np.zeros((1, 6))
+    terminations[0, 1] = 1.0
+    truncations = np.zeros((1, 6))
+    truncations[0, [2, 4]] = 1.0
+    extra = losses.bootstrap_observations(jnp.swapaxes(next_obs, 0, 1),
+                                          jnp.swapaxes(truncations, 0, 1))
+    np.testing.assert_array_equal(np.swapaxes(extra, 0, 1)[0, :, 0], [6.0, 20.0])
+
+    def value(x):
+        return 3.0 * x[..., 0] + 1.0
+
+    old = np.full((1, 6), -7.0)
+    segment = losses.Segments(np.zeros((1, 6)), jnp.swapaxes(extra, 0, 1), terminations,
+                              truncations, old)
+    got = losses.segment_bootstrap_values(value(obs), value(jnp.swapaxes(extra, 0, 1)),
+                                          segment)
+    # V(s'_t) at every step but the second cut, which takes the collecting params' value.
+    np.testing.assert_array_equal(got[0], [value(next_obs)[0, 0], value(obs)[0, 2],
+                                           value(next_obs)[0, 2], value(obs)[0, 4], -7.0,
+                                           value(next_obs)[0, 5]])
+
+
 def test_gae_unroll_changes_speed_only():
     looped = _config(gae_segment_length=4, recompute_advantages=True)
     unrolled = looped.replace(gae_unroll=4)
     state = ppo_jax.init(looped, jax.random.key(0))
-    batch = _random_batch(1)
+    batch = _trajectory_batch(1, 4, one_cut=False)
     networks = make_networks(looped, batch.raw_actions.shape[-1])
     samples = [train.minibatch_samples(state, batch, c, networks) for c in (looped, unrolled)]
     np.testing.assert_allclose(samples[0].advantages, samples[1].advantages, rtol=1e-6,

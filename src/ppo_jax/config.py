@@ -35,6 +35,7 @@ MATMUL_PRECISIONS = ("default", "F32_F32_F32", "TF32_TF32_F32", "TF32_TF32_F32_X
                      "BF16_BF16_F32_X9")
 # The networks' hidden layers' compute dtype (parameters stay float32).
 NETWORK_DTYPES = ("float32", "bfloat16")
+RECOMPUTE_BOOTSTRAPS = ("cuts", "every_step")
 
 
 def _field(default: Any, help: str, **kwargs: Any) -> Any:
@@ -156,6 +157,14 @@ class PPOConfig:
         "value); normalize_advantages normalises the recomputed advantages over the "
         "minibatch; clip_value still clips around the values of the params that collected "
         "the batch")
+    recompute_bootstrap: str = _field(
+        "cuts", "with recompute_advantages, where the loss evaluates the value net at next "
+        "observations: 'cuts' at two per segment (its last step's next observation and the "
+        "final observation of its first time-limit cut before that), taking the next step's "
+        "value elsewhere, which is V(s'_t) in any batch of whole trajectories (a second cut "
+        "in one segment, under a time limit shorter than the segment, bootstraps from the "
+        "collecting params' value); 'every_step' at every step's next observation, for "
+        "batches whose next observations are not the next steps' observations")
     # Implementation details.
     normalize_observations: bool = _field(True, "running mean/std observation normalisation")
     obs_clip: float = _field(10.0, "clip normalised observations to [-obs_clip, obs_clip]")
@@ -291,7 +300,8 @@ def validate(config: PPOConfig) -> None:
                           ("obs_stats_update", OBS_STATS_UPDATES),
                           ("policy_precision", MATMUL_PRECISIONS),
                           ("value_precision", MATMUL_PRECISIONS),
-                          ("policy_dtype", NETWORK_DTYPES), ("value_dtype", NETWORK_DTYPES)):
+                          ("policy_dtype", NETWORK_DTYPES), ("value_dtype", NETWORK_DTYPES),
+                          ("recompute_bootstrap", RECOMPUTE_BOOTSTRAPS)):
         value = getattr(c, name)
         _check(value in choices, name, f"got {value!r}; choose one of: {', '.join(choices)}")
     for net in ("policy", "value"):

@@ -92,12 +92,51 @@ def value_loss(values: jax.Array, returns: jax.Array, old_values: jax.Array | No
 
 class Segments(NamedTuple):
     """What recomputing GAE needs besides the values: `[B, k, ...]`, B whole segments of k
-    steps (segment-major), as `Minibatch.segments` carries them."""
+    steps (segment-major), as `Minibatch.segments` carries them.
 
-    rewards: jax.Array        # [B, k]
-    next_obs: jax.Array       # [B, k, obs_dim] TRUE next observations, already normalised
-    terminations: jax.Array   # [B, k]
-    truncations: jax.Array    # [B, k]
+    With `recompute_bootstrap="every_step"`, `bootstrap_obs` holds the TRUE next
+    observation of every step, `[B, k, obs_dim]`. With "cuts": within a segment the true
+    next observation of a step is the observation of the next step unless the episode
+    ended there (any batch of whole trajectories is so), so the loss needs the value net
+    only at two more observations per segment, `[B, 2, obs_dim]`: the next observation of
+    its last step and the final observation of its first truncated step before the last.
+    An episode cut at a time limit of at least k - 1 steps is cut at most once strictly
+    inside a segment; a second such cut in one segment (a time limit under k - 1 steps)
+    bootstraps from `old_bootstrap_values`, the value the collecting params gave its final
+    observation.
+    """
+
+    rewards: jax.Array               # [B, k]
+    bootstrap_obs: jax.Array         # [B, 2 or k, obs_dim] normalised (see above)
+    terminations: jax.Array          # [B, k]
+    truncations: jax.Array           # [B, k]
+    old_bootstrap_values: jax.Array  # [B, k] V_old(s'_t) of the collecting params
+
+
+def bootstrap_observations(next_obs: jax.Array, truncations: jax.Array) -> jax.Array:
+    """`Segments.bootstrap_obs` `[2, S, ...]` of time-major `[k, S, ...]` segments: the
+    TRUE next observation of each segment's last step, and the final observation of its
+    first truncated step before the last (the last step's again where it has none)."""
+    k = truncations.shape[0]
+    interior = truncations[:-1] > 0
+    first = jnp.where(jnp.any(interior, axis=0), jnp.argmax(interior, axis=0), k - 1)
+    cut = jnp.take_along_axis(next_obs, first.reshape((1, -1) + (1,) * (next_obs.ndim - 2)),
+                              axis=0)[0]
+    return jnp.stack([next_obs[-1], cut])
+
+
+def segment_bootstrap_values(values: jax.Array, extra_values: jax.Array,
+                             segments: Segments) -> jax.Array:
+    """V(s'_t) `[B, k]` of every step of segment-major segments, from the values `[B, k]`
+    of their observations and those `[B, 2]` of `segments.bootstrap_obs` (see `Segments`):
+    the next step's value inside the segment (multiplied by zero where the step
+    terminated), the last step's next observation's value at its end, the first cut's
+    final observation's value there, and `old_bootstrap_values` at any later cut."""
+    interior = jnp.asarray(segments.truncations).at[:, -1].set(0) > 0
+    first = interior & (jnp.cumsum(interior, axis=1) == 1)
+    following = jnp.concatenate([values[:, 1:], extra_values[:, :1]], axis=1)
+    following = jnp.where(first, extra_values[:, 1:2], following)
+    return jnp.where(interior & ~first, segments.old_bootstrap_values, following)
 
 
 class Minibatch(NamedTuple):
@@ -155,7 +194,10 @@ def ppo_loss(params: Any, minibatch: Minibatch, hyper: Any, beta: jax.Array, *,
     values = networks.value.apply(params.value, minibatch.obs)
     advantages, returns = minibatch.advantages, minibatch.returns
     if config.recompute_advantages:
-        bootstrap_values = networks.value.apply(params.value, minibatch.segments.next_obs)
+        bootstrap_values = networks.value.apply(params.value, minibatch.segments.bootstrap_obs)
+        if config.recompute_bootstrap == "cuts":
+            bootstrap_values = segment_bootstrap_values(values, bootstrap_values,
+                                                        minibatch.segments)
         advantages, returns = recompute_targets(values, bootstrap_values, minibatch.segments,
                                                 hyper, config.gae_unroll)
     if config.normalize_advantages:

@@ -276,8 +276,10 @@ def minibatch_samples(state: TrainState, batch: Transition, config: PPOConfig,
                                       unroll=config.gae_unroll)
     gae_inputs = None
     if config.recompute_advantages:
-        gae_inputs = losses.Segments(batch.rewards, next_obs, batch.terminations,
-                                     batch.truncations)
+        bootstrap_obs = (next_obs if config.recompute_bootstrap == "every_step"
+                         else losses.bootstrap_observations(next_obs, batch.truncations))
+        gae_inputs = losses.Segments(batch.rewards, bootstrap_obs, batch.terminations,
+                                     batch.truncations, bootstrap_values)
     samples = losses.Minibatch(obs, batch.raw_actions, batch.log_probs, old_means,
                                old_log_stds, values, advantages, returns, gae_inputs)
     if config.recompute_advantages:
