@@ -290,3 +290,27 @@ def test_segments_with_recomputed_advantages_learn_probe_target():
     assert np.all(returns[:, 0] < -4.0), returns[:, 0]
     final = returns[:, -5:].mean(axis=1)
     assert np.all(final > -0.5), final
+
+
+def test_both_bootstraps_give_one_update_on_a_collected_batch():
+    # A real rollout (time limits of 6 steps: cuts inside segments of 4, never two): the
+    # next observation of a step is the next step's observation unless the episode ended.
+    config = _config(gae_segment_length=4, recompute_advantages=True, episode_length=6,
+                     reset="random")
+    state = ppo_jax.init(config, jax.random.key(3))
+    env = train._env(config)
+    networks = make_networks(config, env.action_size)
+    _, batch, _, _ = train.collect_fn(state, config, env=env, networks=networks)
+    assert float(jnp.sum(batch.truncations)) > 0
+    ended = jnp.maximum(batch.terminations, batch.truncations)[:-1, :, None] > 0
+    assert bool(jnp.all(jnp.where(ended, True, batch.next_obs[:-1] == batch.obs[1:])))
+    other = ppo_jax.init(config, jax.random.key(9)).params.value
+    moved = state.replace(params=state.params._replace(value=other))
+    results = []
+    for mode in ("cuts", "every_step"):
+        mode_config = config.replace(recompute_bootstrap=mode)
+        samples = train.minibatch_samples(state, batch, mode_config, networks)
+        results.append(_loss_and_grads(moved.params, samples, moved, networks, mode_config))
+    for name in results[0][1]:
+        np.testing.assert_allclose(results[0][1][name], results[1][1][name], rtol=1e-5,
+                                   atol=1e-7, err_msg=name)
