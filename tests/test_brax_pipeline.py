@@ -42,14 +42,19 @@ def test_our_solver_loops_follow_brax_own_step(name, loop):
     assert env._pipeline is PIPELINES[loop]
     # The solver has work to do: contacts push back on some step of the rollout.
     assert np.abs(np.asarray(brax_run[2])).max() > 1e-3
-    # The parallel line search rounds the solver's forces a little differently from Brax's
-    # scan, by how much depends on the CPU: halfcheetah's forces needed rtol 1.2e-5 (1.6e-3 on
-    # a force of 145) on 2 cores of an AMD EPYC with avx2 (2026-12-21), where q, qd and obs
-    # needed under 1e-6. The forces get rtol 1e-4; what they move stays at 1e-5.
+    # "while" runs Brax's iterates. The parallel line search rounds the solver's forces a
+    # little differently from Brax's scan, and by how much depends on the CPU; what the
+    # forces move (qd, then q and obs) follows. Halfcheetah's forces needed rtol 1.2e-5 on 2
+    # cores of an AMD EPYC with avx2 (2026-12-21) and 7.6e-5 on 2 cores of one with avx512
+    # (2026-12-24), its qd and obs under 1e-6 and 1.5e-5 there (beyond atol 1e-5; hopper's
+    # none). The parallel loop gets about ten times those: rtol 1e-3 on the forces, 2e-4 on
+    # the rest. One solver iteration fewer (3 instead of 4, parallel loop) puts halfcheetah's
+    # qd off by a relative 91 within these 12 steps (avx512 EPYC, 2026-12-24).
     names = ("q", "qd", "qf_constraint", "obs", "reward")
     for theirs, mine, what in zip(brax_run, ours, names, strict=True):
-        np.testing.assert_allclose(np.asarray(mine), np.asarray(theirs), atol=1e-5,
-                                   rtol=1e-4 if what == "qf_constraint" else 1e-5, err_msg=what)
+        rtol = 1e-5 if loop == "while" else 1e-3 if what == "qf_constraint" else 2e-4
+        np.testing.assert_allclose(np.asarray(mine), np.asarray(theirs), atol=1e-5, rtol=rtol,
+                                   err_msg=what)
 
 
 @pytest.mark.parametrize("maxls", [0, 1, 15, 50])
