@@ -856,6 +856,26 @@ def parse_changes(items: list[str]) -> dict[str, Any]:
     return changes
 
 
+def add_preset_flags(parser: argparse.ArgumentParser) -> None:
+    """`--preset NAME` (default brax_ant) and the repeatable `--set FIELD=VALUE`: the config
+    a tool script studies (`preset_config`)."""
+    parser.add_argument("--preset", default="brax_ant")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="change a field of the preset (repeatable)")
+
+
+def preset_config(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
+    """The config of `add_preset_flags`' flags, and the changes to the preset.
+
+    Raises:
+      ValueError, TypeError: naming the bad `--set` item or field value.
+    """
+    from ppo_jax.config import make_config
+
+    changes = parse_changes(args.set)
+    return make_config(args.preset, **changes), changes
+
+
 def default_backend() -> str:
     """JAX's default backend, asked in a child process: the parent must not initialise the
     GPU, or JAX would reserve most of its memory before the workers start. Where JAX cannot

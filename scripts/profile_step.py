@@ -256,9 +256,7 @@ def print_summary(s: dict[str, Any]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--preset", default="brax_ant")
-    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="change a field of the preset (repeatable)")
+    benchmark.add_preset_flags(parser)
     parser.add_argument("--iterations", type=int, default=3, help="traced iterations")
     parser.add_argument("--xla-flags", metavar="FLAGS",
                         help="XLA_FLAGS for this run (replaces the environment's); give it "
@@ -273,9 +271,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.xla_flags is not None:
         os.environ["XLA_FLAGS"] = args.xla_flags  # before jax starts its backend
     try:
-        changes = benchmark.parse_changes(args.set)
-        from ppo_jax.config import make_config
-        config = make_config(args.preset, **changes)
+        config, changes = benchmark.preset_config(args)
     except (ValueError, TypeError) as error:
         print(f"profile_step.py: {error}", file=sys.stderr)
         return 2

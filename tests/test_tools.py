@@ -958,3 +958,48 @@ def test_bench_placement_times_the_raw_step_in_each_part_and_refuses_bad_input(t
             placement.main(argv)
         assert err.value.code == 2
         assert message in capsys.readouterr().err
+
+
+def test_cost_step_counts_each_part_at_its_shapes(tmp_path, capsys):
+    cost_step = _script("cost_step")
+    small = ["--preset", "pendulum", "--set", "num_envs=4", "--set", "unroll_length=32",
+             "--set", "num_minibatches=2", "--set", "num_epochs=3", "--set",
+             "gae_segment_length=8", "--set", "recompute_advantages=true"]
+    out = tmp_path / "cost.json"
+    assert cost_step.main([*small, "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    parts = report["parts"]
+    assert {name: p["trips"] for name, p in parts.items()} == {
+        "acting_step": 32, "gae_inputs": 1, "epoch_shuffle": 3, "sgd_step": 6, "loss_grad": 0}
+    assert parts["sgd_step"]["flops"] > parts["loss_grad"]["flops"] > 0
+    assert report["per_iteration"]["flops"] == pytest.approx(
+        32 * parts["acting_step"]["flops"] + parts["gae_inputs"]["flops"]
+        + 3 * parts["epoch_shuffle"]["flops"] + 6 * parts["sgd_step"]["flops"])
+    assert "iteration" in capsys.readouterr().out
+
+    def loss_flops(*changes: str) -> float:
+        assert cost_step.main([*small, *[a for c in changes for a in ("--set", c)],
+                               "--out", str(out)]) == 0
+        return json.loads(out.read_text())["parts"]["loss_grad"]["flops"]
+
+    # The loss's work follows the minibatch: twice the envs, about twice the flops; and the
+    # value net at every step's next observation costs more than at two a segment.
+    base = loss_flops()
+    assert 1.8 < loss_flops("num_envs=8") / base < 2.2
+    assert loss_flops("recompute_bootstrap=every_step") > base
+    assert cost_step.main([*small, "--set", "no_such_field=1"]) == 2
+    assert "no_such_field" in capsys.readouterr().err
+
+
+def test_cost_step_counts_a_loop_body_once():
+    """What the script's text says of XLA's cost analysis, checked on this JAX."""
+    import jax
+
+    cost_step = _script("cost_step")
+    x = jax.ShapeDtypeStruct((64, 64), jnp.float32)
+    one = cost_step.cost(lambda a: a @ a, x)
+    looped = cost_step.cost(
+        lambda a: jax.lax.scan(lambda c, _: (c @ a, None), a, None, length=10)[0], x)
+    assert one["loops"] == [] and looped["loops"] == [10]
+    # One product's flops (and the loop counter's two), not ten products'.
+    assert looped["flops"] == pytest.approx(one["flops"], rel=1e-3)

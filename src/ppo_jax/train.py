@@ -399,6 +399,22 @@ def _scale_rewards(state: TrainState, batch: Transition, config: PPOConfig,
     return scaled, state.replace(return_stats=return_stats, discounted_return=discounted)
 
 
+def acting_policy(state: TrainState, config: PPOConfig, *, env: Env, networks: Networks
+                  ) -> Any:
+    """`(raw obs [B, obs_dim], key) -> PolicyOutput`: the state's policy as the rollout
+    samples it (observations normalised with the state's statistics, actions squashed or
+    clipped into the env's range)."""
+    low, high = environments.action_range(env)
+
+    def act(obs: jax.Array, step_key: jax.Array) -> Any:
+        return policy_action(networks.policy, state.params.policy, state.obs_stats, obs,
+                             step_key, normalize=config.normalize_observations,
+                             obs_clip=config.obs_clip, squash=config.squash,
+                             action_low=low, action_high=high)
+
+    return act
+
+
 def collect_fn(state: TrainState, config: PPOConfig, *, env: Env, networks: Networks,
                mesh: Mesh | None = None
                ) -> tuple[TrainState, Transition, EpisodeSums, jax.Array]:
@@ -419,15 +435,8 @@ def collect_fn(state: TrainState, config: PPOConfig, *, env: Env, networks: Netw
         raise ValueError(f"state: holds {slots} inline evaluation but the config has "
                          f"eval_inline={config.eval_inline}, eval_episodes="
                          f"{config.eval_episodes}; build it with init() of this config")
-    low, high = environments.action_range(env)
     key, rollout_key = jax.random.split(state.key)
-
-    def act(obs, step_key):
-        return policy_action(networks.policy, state.params.policy, state.obs_stats, obs,
-                             step_key, normalize=config.normalize_observations,
-                             obs_clip=config.obs_clip, squash=config.squash,
-                             action_low=low, action_high=high)
-
+    act = acting_policy(state, config, env=env, networks=networks)
     passengers = None
     if evaluation is not None:
         evaluation = evaluate.start_inline(evaluation, config, env, state.iteration,
