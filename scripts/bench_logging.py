@@ -41,7 +41,7 @@ import benchmark  # noqa: E402
 
 import ppo_jax  # noqa: E402
 from ppo_jax import runner
-from ppo_jax.logging import write_json
+from ppo_jax.logging import output_file, write_json
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--compare-rev", default=None,
                         help="also time the runner of this git revision")
-    parser.add_argument("--out", default="benchmarks/logging.json")
+    parser.add_argument("--out", type=output_file, default="benchmarks/logging.json")
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error(f"--repeats: must be at least 1, got {args.repeats}")

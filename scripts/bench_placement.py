@@ -43,6 +43,8 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # scripts/, for benchmark.py's helpers
 import benchmark  # noqa: E402
 
+from ppo_jax.logging import output_file  # noqa: E402
+
 
 def _ints(text: str) -> list[int]:
     try:
@@ -102,7 +104,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="seconds of idle between those timings (does a slow kind recover?)")
     p.add_argument("--compile-only", action="store_true",
                    help="with --train: compile the update step (init runs) but never run it")
-    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--out", type=output_file, default=None)
     args = p.parse_args(argv)
     if args.steps <= 0 or args.seconds <= 0 or args.train_iterations <= 0:
         p.error("--steps, --seconds and --train-iterations must be positive")

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import ppo_jax
 from ppo_jax import environments, rollout, train
 from ppo_jax.config import RESETS
-from ppo_jax.logging import write_json
+from ppo_jax.logging import output_file, write_json
 
 DEFAULT_TASKS = ("brax/inverted_double_pendulum?backend=mjx",
                  "brax/inverted_pendulum?backend=mjx", "brax/hopper?backend=generalized")
@@ -151,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="PPOConfig.sgd_unroll (default: %(default)s)")
     parser.add_argument("--parts", default=",".join(PARTS), help="comma-separated programs "
                         "to time (default: %(default)s); the shares need their parts")
-    parser.add_argument("--out", default="benchmarks/reset.json")
+    parser.add_argument("--out", type=output_file, default="benchmarks/reset.json")
     args = parser.parse_args(argv)
     for flag, value in (("--lanes", args.lanes), ("--calls", args.calls),
                         ("--episode-length", args.episode_length), ("--actors", args.actors),

@@ -20,7 +20,7 @@ import jax
 
 import ppo_jax
 from ppo_jax import sharding
-from ppo_jax.logging import write_json
+from ppo_jax.logging import output_file, write_json
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--backend", default=None)
     parser.add_argument("--num-envs", type=int, default=None)
     parser.add_argument("--calls", type=int, default=30)
-    parser.add_argument("--out", default="benchmarks/sharding.json")
+    parser.add_argument("--out", type=output_file, default="benchmarks/sharding.json")
     args = parser.parse_args(argv)
     overrides = {k: v for k, v in (("backend", args.backend), ("num_envs", args.num_envs))
                  if v is not None}

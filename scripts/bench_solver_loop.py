@@ -37,7 +37,7 @@ import numpy as np
 
 from ppo_jax import environments
 from ppo_jax.config import SOLVER_LOOPS
-from ppo_jax.logging import write_json
+from ppo_jax.logging import output_file, write_json
 
 DEFAULT_TASKS = ("brax/halfcheetah", "brax/hopper", "brax/walker2d")  # Table 1's generalized
 
@@ -158,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--passes", type=int, metavar="STEPS", default=0,
                         help="also count the while loops' passes (the batch's largest) over "
                         "this many env steps, one jitted step at a time (default 0: no count)")
-    parser.add_argument("--out", default="benchmarks/solver_loop.json")
+    parser.add_argument("--out", type=output_file, default="benchmarks/solver_loop.json")
     args = parser.parse_args(argv)
     if args.passes < 0:
         parser.error(f"--passes: must be 0 or more, got {args.passes}")

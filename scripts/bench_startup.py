@@ -34,11 +34,12 @@ import json
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])  # scripts/, for benchmark.py's helpers
 
 import benchmark  # noqa: E402
+
+from ppo_jax.logging import output_file  # noqa: E402
 
 PARTS = ("timeline", "fused", "collect", "learn", "halves")
 DEFAULT_PARTS = PARTS[:4]
@@ -130,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"comma-separated, of {', '.join(PARTS)} (default: "
                              f"{','.join(DEFAULT_PARTS)})")
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds per part")
-    parser.add_argument("--out", type=Path, help="JSON file; default "
+    parser.add_argument("--out", type=output_file, help="JSON file; default "
                         "benchmarks/startup_<platform>.json")
     parser.add_argument("--child", choices=PARTS, help=argparse.SUPPRESS)
     parser.add_argument("--child-changes", help=argparse.SUPPRESS)

@@ -1223,6 +1223,7 @@ def merge_rows(new: list[dict[str, Any]], old: list[dict[str, Any]]) -> list[dic
 
 def main(argv: list[str] | None = None) -> int:
     from ppo_jax.config import SOLVER_LOOPS
+    from ppo_jax.logging import output_folder
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     mode = parser.add_mutually_exclusive_group()
@@ -1270,7 +1271,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="time the start to the first iteration in N fresh processes of "
                              "each trainer (the row's own and N-1 start-only ones, the order "
                              "alternating) and report the medians (default 1)")
-    parser.add_argument("--out", default=str(ROOT / "benchmarks"))
+    parser.add_argument("--out", type=output_folder, default=str(ROOT / "benchmarks"))
     parser.add_argument("--compile-cache", type=Path,
                         default=(Path(os.environ["JAX_COMPILATION_CACHE_DIR"]) if
                                  os.environ.get("JAX_COMPILATION_CACHE_DIR") else None),

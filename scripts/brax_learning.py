@@ -25,7 +25,7 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])  # scripts/, for benchmark.py's h
 import benchmark  # noqa: E402
 
 import ppo_jax  # noqa: E402
-from ppo_jax.logging import write_json  # noqa: E402
+from ppo_jax.logging import output_file, write_json  # noqa: E402
 
 
 class _Reached(Exception):
@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--num-envs", type=int, default=None,
                         help="default: the preset's")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default="benchmarks/brax_learning.json")
+    parser.add_argument("--out", type=output_file, default="benchmarks/brax_learning.json")
     args = parser.parse_args(argv)
 
     import jax

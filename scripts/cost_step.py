@@ -37,12 +37,13 @@ import functools
 import json
 import re
 import sys
-from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])  # scripts/, for benchmark.py's helpers
 
 import benchmark  # noqa: E402
+
+from ppo_jax.logging import output_file  # noqa: E402
 
 COUNTS = ("flops", "transcendentals", "bytes accessed")
 
@@ -140,7 +141,7 @@ def print_report(report: dict[str, Any]) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     benchmark.add_preset_flags(parser)
-    parser.add_argument("--out", type=Path, help="write the report as JSON here too")
+    parser.add_argument("--out", type=output_file, help="write the report as JSON here too")
     args = parser.parse_args(argv)
     try:
         config, changes = benchmark.preset_config(args)

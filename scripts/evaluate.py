@@ -19,7 +19,7 @@ import jax
 
 from ppo_jax import environments, evaluate, runner
 from ppo_jax.checkpoint import CheckpointError
-from ppo_jax.logging import write_json
+from ppo_jax.logging import output_file, write_json
 from ppo_jax.policy import load_policy
 
 MODES = ("deterministic", "stochastic")
@@ -66,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("run", metavar="OUT", help="run folder (holds config.json and "
                         "checkpoints/)")
     parser.add_argument("--episodes", type=int, default=16, help="episodes per policy")
-    parser.add_argument("--out", default=None, help="JSON file to write (default: print only)")
+    parser.add_argument("--out", type=output_file, default=None,
+                        help="JSON file to write (default: print only)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--episode-length", type=int, default=None,
                         help="time limit; default the run's")

@@ -35,6 +35,8 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])  # scripts/, for benchmark.py's h
 
 import benchmark  # noqa: E402
 
+from ppo_jax.logging import output_file  # noqa: E402
+
 OUR_DIAGNOSTICS = ("entropy", "policy_std", "approx_kl", "clip_fraction", "explained_variance",
                    "value_loss", "first_ratio", "episode_return")
 BRAX_DIAGNOSTICS = ("policy_dist_mean_std", "kl_mean", "entropy_loss", "v_loss")
@@ -202,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-envs", type=int, default=16)
     parser.add_argument("--eval-seed", type=int, default=7)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default="benchmarks/learning_parity_cpu.json")
+    parser.add_argument("--out", type=output_file, default="benchmarks/learning_parity_cpu.json")
     args = parser.parse_args(argv)
     try:
         changes = benchmark.parse_changes(args.set)
@@ -233,6 +235,7 @@ def main(argv: list[str] | None = None) -> int:
                       "(benchmark._first_episode_return)",
     })
     report.setdefault("runs", {})[name] = result
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(report, indent=1) + "\n")
     print(f"wrote {name} to {path}")
     return 0

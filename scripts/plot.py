@@ -20,6 +20,7 @@ import os
 import sys
 
 from ppo_jax import plotting
+from ppo_jax.logging import output_file
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -28,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
                                      epilog=__doc__.split("\n\n", 1)[1])
     parser.add_argument("runs", nargs="+", metavar="RUN",
                         help="run folder, folder of run folders, or LABEL=PATH")
-    parser.add_argument("--out", required=True, help="PNG file to write")
+    parser.add_argument("--out", type=output_file, required=True, help="PNG file to write")
     parser.add_argument("--group-by", nargs="+", default=None, metavar="FIELD",
                         help="config fields that name a group (e.g. env objective); "
                              "'path' gives every run its own curve")
@@ -51,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         print("plot: matplotlib is not installed (pip install 'ppo-jax[plot]')", file=sys.stderr)
         return 2
     if suffix not in formats:
-        parser.error(f"--out: {args.out!r} has no image extension matplotlib writes; choose "
+        parser.error(f"--out: {str(args.out)!r} has no image extension matplotlib writes; choose "
                      f"one of: {', '.join(sorted(formats))}")
     try:
         runs = plotting.load_runs(args.runs)

@@ -43,6 +43,8 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])  # scripts/, for benchmark.py's h
 
 import benchmark  # noqa: E402
 
+from ppo_jax.logging import output_folder  # noqa: E402
+
 # Innermost first: a kernel belongs to the first of these its op name contains.
 SCOPES = ("physics", "policy", "env_step", "acting", "loss_grad", "optimizer", "sgd",
           "gae_inputs", "learning")
@@ -261,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--xla-flags", metavar="FLAGS",
                         help="XLA_FLAGS for this run (replaces the environment's); give it "
                         "as --xla-flags=FLAGS, since FLAGS start with '--'")
-    parser.add_argument("--out", type=Path, default=Path("out/profile"),
+    parser.add_argument("--out", type=output_folder, default="out/profile",
                         help="folder for profile.json and the trace")
     args = parser.parse_args(argv)
     if args.iterations < 1:

@@ -21,6 +21,7 @@ import jax
 
 from ppo_jax import environments, render, runner
 from ppo_jax.checkpoint import CheckpointError
+from ppo_jax.logging import output_file
 from ppo_jax.policy import load_policy
 
 
@@ -29,10 +30,10 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
                                      epilog=__doc__.split("\n\n", 1)[1])
     parser.add_argument("run", metavar="OUT", help="run folder")
-    parser.add_argument("--out", required=True, help="HTML file to write")
+    parser.add_argument("--out", type=output_file, required=True, help="HTML file to write")
     parser.add_argument("--episode-length", type=int, default=None,
                         help="steps at most; default the run's time limit")
-    parser.add_argument("--video", default=None, metavar="FILE",
+    parser.add_argument("--video", type=output_file, default=None, metavar="FILE",
                         help="video path (.mp4 or .gif) for MJCF tasks; default next to "
                              "--out, .mp4 if ffmpeg is installed else .gif")
     parser.add_argument("--no-video", action="store_true", help="HTML only")
@@ -77,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, reason in failures.items():
             print(f"  {name}: {reason}")
         return 0
-    video = args.video or os.path.splitext(args.out)[0] + ".mp4"
+    video = str(args.video) if args.video else os.path.splitext(args.out)[0] + ".mp4"
     try:
         written = render.write_video(env, trajectory, video, backend=backend, fps=args.fps)
     except RuntimeError as error:

@@ -87,6 +87,7 @@ import numpy as np
 import ppo_jax
 from ppo_jax import environments, runner
 from ppo_jax.evaluate import episode_length_of, run_episodes
+from ppo_jax.logging import output_folder
 
 PAPER_TASKS = ("brax/halfcheetah", "brax/hopper", "brax/inverted_double_pendulum",
                "brax/inverted_pendulum", "brax/reacher", "brax/swimmer", "brax/walker2d")
@@ -1501,7 +1502,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="points per learning curve")
     parser.add_argument("--toy", action="store_true", help="CPU test size: 2 of our tasks, "
                         "2 settings, 2 seeds, 4096 steps")
-    parser.add_argument("--out", type=pathlib.Path, help="output folder (default results; "
+    parser.add_argument("--out", type=output_folder, help="output folder (default results; "
                         "--toy: a folder under the system's temp dir)")
     parser.add_argument("--resume", type=pathlib.Path, action="append", default=[],
                         help="also reuse finished tasks found in DIR/raw (repeatable)")

@@ -19,7 +19,7 @@ import sys
 
 from ppo_jax import runner, transfer
 from ppo_jax.checkpoint import CheckpointError
-from ppo_jax.logging import write_json
+from ppo_jax.logging import output_file, write_json
 from ppo_jax.policy import load_policy
 
 
@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episode-length", type=int, default=None,
                         help="time limit; default the run's")
     parser.add_argument("--seed", type=int, default=0, help="draws the start states")
-    parser.add_argument("--out", default=None, help="JSON file to write")
+    parser.add_argument("--out", type=output_file, default=None, help="JSON file to write")
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error("--episodes: must be a positive integer")

@@ -1003,3 +1003,39 @@ def test_cost_step_counts_a_loop_body_once():
     assert one["loops"] == [] and looped["loops"] == [10]
     # One product's flops (and the loop counter's two), not ten products'.
     assert looped["flops"] == pytest.approx(one["flops"], rel=1e-3)
+
+
+@pytest.mark.parametrize("name, argv", [
+    ("plot", ["no_such_run", "--out", "{bad}/curve.png"]),
+    ("render", ["no_such_run", "--out", "{bad}/rollout.html"]),
+    ("render", ["no_such_run", "--out", "{tmp}/r.html", "--video", "{bad}/v.mp4"]),
+    ("evaluate", ["no_such_run", "--out", "{bad}/eval.json"]),
+    ("cost_step", ["--preset", "pendulum", "--out", "{bad}/cost.json"]),
+    ("profile_step", ["--preset", "pendulum", "--out", "{bad}/profile"]),
+    ("benchmark", ["--tiny", "--out", "{bad}/bench"]),
+    ("bench_reset", ["--out", "{bad}/reset.json"]),
+    ("reproduce_paper", ["--toy", "--out", "{bad}/repro"]),
+])
+def test_scripts_refuse_an_output_they_cannot_write_before_any_work(name, argv, tmp_path,
+                                                                     capsys):
+    """A path under a regular file cannot be written: the script ends with argparse's
+    one-line error naming the flag (status 2) before reading its input (the run named
+    here does not exist, so work would have failed otherwise)."""
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    args = [a.format(bad=blocker, tmp=tmp_path) for a in argv]
+    flag = "--video" if "--video" in argv else "--out"
+    with pytest.raises(SystemExit) as stopped:
+        _script(name).main(args)
+    assert stopped.value.code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"argument {flag}: cannot make the folder" in last and str(blocker) in last, last
+
+
+def test_check_output_writes_nothing_and_refuses_a_folder_for_a_file(tmp_path):
+    path = tmp_path / "new" / "deeper" / "x.json"
+    assert log_lib.check_output(path) == str(path)
+    assert log_lib.check_output(tmp_path / "made", folder=True) == str(tmp_path / "made")
+    assert list(tmp_path.iterdir()) == []  # a check, not a write
+    with pytest.raises(log_lib.OutputError, match=r"^--file: .* is a folder; give a file"):
+        log_lib.check_output(tmp_path, flag="--file")

@@ -6,9 +6,11 @@ formats and writes them.
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
+import pathlib
 import sys
 from typing import Any, TextIO
 
@@ -32,6 +34,56 @@ def write_json(path: str | os.PathLike, data: Any, *, sort_keys: bool = False) -
         json.dump(data, f, indent=2, sort_keys=sort_keys)
         f.write("\n")
     os.replace(tmp, path)
+
+
+class OutputError(ValueError):
+    """A path a program cannot write to; the message is one line naming the flag and why."""
+
+
+def check_output(path: str | os.PathLike, *, flag: str | None = "--out",
+                 folder: bool = False) -> str:
+    """Checks, without writing anything, that this process could write `path` (a file, or
+    with `folder=True` a folder), making the folders it needs: for a program to call before
+    the work whose result goes there, so that a bad path costs nothing. Returns the absolute
+    path.
+
+    Raises:
+      OutputError: naming `flag` (unless None), the path and why: a folder given for a
+        file, a file where a folder of the path should be, a folder that is not writable.
+    """
+    prefix = f"{flag}: " if flag else ""
+    path = os.path.abspath(os.path.expanduser(os.fspath(path)))
+    target = path if folder else os.path.dirname(path)
+    if not folder and os.path.isdir(path):
+        raise OutputError(f"{prefix}{path!r} is a folder; give a file's path")
+    existing = target  # the nearest part of the path that exists
+    while not os.path.exists(existing) and os.path.dirname(existing) != existing:
+        existing = os.path.dirname(existing)
+    if not os.path.isdir(existing):
+        raise OutputError(f"{prefix}cannot make the folder {target!r} ({existing!r} is a "
+                          "file)")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise OutputError(f"{prefix}the folder {existing!r} is not writable")
+    return path
+
+
+def output_file(text: str) -> pathlib.Path:
+    """An argparse `type` for a file a program will write: `check_output` at parse time,
+    so that a bad path ends the program with argparse's one-line error before any work."""
+    try:
+        check_output(text, flag=None)
+    except OutputError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+    return pathlib.Path(text)
+
+
+def output_folder(text: str) -> pathlib.Path:
+    """`output_file` for a folder a program will write into."""
+    try:
+        check_output(text, flag=None, folder=True)
+    except OutputError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+    return pathlib.Path(text)
 
 
 class MetricsLog:
