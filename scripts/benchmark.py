@@ -865,15 +865,19 @@ def add_preset_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def preset_config(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
-    """The config of `add_preset_flags`' flags, and the changes to the preset.
+    """The config of `add_preset_flags`' flags, and the changes to the preset; its env is
+    built here (the process's shared one), so an unknown env is refused before any work.
 
     Raises:
-      ValueError, TypeError: naming the bad `--set` item or field value.
+      ValueError, TypeError: naming the bad `--set` item, field value or env.
     """
+    from ppo_jax import environments
     from ppo_jax.config import make_config
 
     changes = parse_changes(args.set)
-    return make_config(args.preset, **changes), changes
+    config = make_config(args.preset, **changes)
+    environments.make_env_from_config(config)
+    return config, changes
 
 
 def default_backend() -> str:

@@ -989,6 +989,8 @@ def test_cost_step_counts_each_part_at_its_shapes(tmp_path, capsys):
     assert loss_flops("recompute_bootstrap=every_step") > base
     assert cost_step.main([*small, "--set", "no_such_field=1"]) == 2
     assert "no_such_field" in capsys.readouterr().err
+    assert cost_step.main([*small, "--set", "env=brax/nope"]) == 2
+    assert capsys.readouterr().err.startswith("cost_step.py: env: unknown environment 'brax/nope'")
 
 
 def test_cost_step_counts_a_loop_body_once():
