@@ -108,6 +108,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.steps <= 0 or args.seconds <= 0 or args.train_iterations <= 0:
         p.error("--steps, --seconds and --train-iterations must be positive")
+    if any(n < 1 for n in args.num_envs):
+        p.error(f"--num-envs: every batch needs at least one env, got {args.num_envs}")
     if args.after_repeats < 1 or args.after_gap_s < 0:
         p.error("--after-repeats must be positive and --after-gap-s non-negative")
     args.changes, args.config = {}, None

@@ -1298,6 +1298,8 @@ def main(argv: list[str] | None = None) -> int:
         args.budget_s = 1500.0 if args.tiny else 540.0
     if args.start_repeats < 1:
         parser.error(f"--start-repeats: expected a count of at least 1, got {args.start_repeats}")
+    if not args.budget_s > 0:
+        parser.error(f"--budget-s: must be a positive number of seconds, got {args.budget_s}")
     try:
         rows = selected_rows(args)
     except ValueError as error:

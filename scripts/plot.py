@@ -59,7 +59,11 @@ def main(argv: list[str] | None = None) -> int:
     except FileNotFoundError as error:
         print(f"plot: {error}", file=sys.stderr)
         return 2
-    groups = plotting.group_runs(runs, args.group_by)
+    try:
+        groups = plotting.group_runs(runs, args.group_by)
+    except ValueError as error:
+        print(f"plot: {error}", file=sys.stderr)
+        return 2
     panels = plotting.plot_runs(groups, args.out, spread=args.spread, smoothing=args.smooth,
                                 width=args.width, height=args.height, dpi=args.dpi,
                                 title=args.title)

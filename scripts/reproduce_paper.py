@@ -1604,6 +1604,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                      f"and --minibatch-size {args.minibatch_size}")
     if args.gpus is not None and args.gpus <= 0:
         parser.error("--gpus: must be positive")
+    if args.time_budget is not None and not args.time_budget > 0:
+        parser.error(f"--time-budget: must be a positive number of seconds, got "
+                     f"{args.time_budget}")
     if args.sgd_unroll < 1:
         parser.error(f"--sgd-unroll: must be a positive integer, got {args.sgd_unroll}")
     if args.compile_ahead < 0:

@@ -1041,3 +1041,26 @@ def test_check_output_writes_nothing_and_refuses_a_folder_for_a_file(tmp_path):
     assert list(tmp_path.iterdir()) == []  # a check, not a write
     with pytest.raises(log_lib.OutputError, match=r"^--file: .* is a folder; give a file"):
         log_lib.check_output(tmp_path, flag="--file")
+
+
+@pytest.mark.parametrize("name, argv, message", [
+    ("benchmark", ["--tiny", "--budget-s", "-1"], "--budget-s: must be a positive number"),
+    ("reproduce_paper", ["--toy", "--dry-run", "--time-budget", "0"],
+     "--time-budget: must be a positive number"),
+    ("bench_placement", ["--num-envs", "4,0"], "--num-envs: every batch needs at least one"),
+])
+def test_scripts_refuse_budgets_and_batches_that_cannot_run(name, argv, message, tmp_path,
+                                                             capsys):
+    with pytest.raises(SystemExit) as stopped:
+        _script(name).main([*argv, "--out", str(tmp_path / "out" / "x.json")])
+    assert stopped.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_plot_refuses_a_group_field_no_run_has(run_dir, tmp_path, capsys):
+    out = str(tmp_path / "c.png")
+    assert _script("plot").main([run_dir, "--group-by", "env", "colour", "--out", out]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("plot: --group-by: no run's config has the field(s) colour;")
+    assert not os.path.exists(out)

@@ -146,9 +146,18 @@ def group_runs(runs: Sequence[Run], group_by: Sequence[str] | None = None
 
     Returns:
       label -> runs.
+
+    Raises:
+      ValueError: a `group_by` field (other than "path") that no run's config has.
     """
     groups: dict[str, list[Run]] = {}
     if group_by:
+        unknown = [field for field in group_by if field != "path"
+                   and not any(field in run.config for run in runs)]
+        if unknown:
+            raise ValueError(f"--group-by: no run's config has the field(s) "
+                             f"{', '.join(unknown)}; the configs have: "
+                             f"{', '.join(sorted({k for r in runs for k in r.config}))}")
         for run in runs:
             values = [os.path.basename(run.path.rstrip("/")) if field == "path"
                       else _text(run.config.get(field)) for field in group_by]
