@@ -31,10 +31,8 @@ does to the work before a GPU times it.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import datetime
 import functools
-import json
 import re
 import sys
 from typing import Any
@@ -43,7 +41,7 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])  # scripts/, for benchmark.py's h
 
 import benchmark  # noqa: E402
 
-from ppo_jax.logging import output_file  # noqa: E402
+from ppo_jax.logging import output_file, write_json  # noqa: E402
 
 COUNTS = ("flops", "transcendentals", "bytes accessed")
 
@@ -78,9 +76,8 @@ def part_costs(config: Any) -> dict[str, dict[str, Any]]:
     networks = make_networks(config, env.action_size)
     _, batch, _, _ = jax.eval_shape(
         functools.partial(train.collect_fn, config=config, env=env, networks=networks), state)
-    samples = jax.eval_shape(
-        functools.partial(train.minibatch_samples, config=config, networks=networks),
-        state, batch)
+    gae_inputs = functools.partial(train.minibatch_samples, config=config, networks=networks)
+    samples = jax.eval_shape(gae_inputs, state, batch)
     units = samples.values.shape[0]  # transitions, or whole segments
     minibatch = jax.tree.map(
         lambda x: jax.ShapeDtypeStruct((units // config.num_minibatches,) + x.shape[1:],
@@ -111,9 +108,7 @@ def part_costs(config: Any) -> dict[str, dict[str, Any]]:
     sgd_trips = config.num_minibatches * config.num_epochs
     return {
         "acting_step": {**cost(acting_step, state, key), "trips": config.unroll_length},
-        "gae_inputs": {**cost(functools.partial(train.minibatch_samples, config=config,
-                                                networks=networks), state, batch),
-                       "trips": 1},
+        "gae_inputs": {**cost(gae_inputs, state, batch), "trips": 1},
         "epoch_shuffle": {**cost(epoch_shuffle, samples, key), "trips": config.num_epochs},
         "sgd_step": {**cost(sgd_step, state, carried, minibatch), "trips": sgd_trips},
         "loss_grad": {**cost(loss_grad, state, minibatch), "trips": 0},
@@ -154,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     device = jax.devices()[0]
     report = {
         "preset": args.preset, "changes": changes,
-        "config": {f.name: getattr(config, f.name) for f in dataclasses.fields(config)},
+        "config": config.to_dict(),
         "steps_per_iteration": config.batch_size, "parts": parts,
         "per_iteration": per_iteration(parts), "device": device.device_kind,
         "platform": device.platform, "versions": benchmark._versions(),  # noqa: SLF001
@@ -162,8 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     print_report(report)
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(report, indent=1, default=str) + "\n")
+        write_json(args.out, report)
         print(f"wrote {args.out}")
     return 0
 

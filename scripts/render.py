@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, reason in failures.items():
             print(f"  {name}: {reason}")
         return 0
-    video = str(args.video) if args.video else os.path.splitext(args.out)[0] + ".mp4"
+    video = args.video or os.path.splitext(args.out)[0] + ".mp4"
     try:
         written = render.write_video(env, trajectory, video, backend=backend, fps=args.fps)
     except RuntimeError as error:

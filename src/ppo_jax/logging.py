@@ -43,9 +43,9 @@ class OutputError(ValueError):
 def check_output(path: str | os.PathLike, *, flag: str | None = "--out",
                  folder: bool = False) -> str:
     """Checks, without writing anything, that this process could write `path` (a file, or
-    with `folder=True` a folder), making the folders it needs: for a program to call before
-    the work whose result goes there, so that a bad path costs nothing. Returns the absolute
-    path.
+    with `folder=True` a folder), the folders it lacks made later by whoever writes there:
+    for a program to call before the work whose result goes there, so that a bad path costs
+    nothing. Returns the absolute path.
 
     Raises:
       OutputError: naming `flag` (unless None), the path and why: a folder given for a
@@ -67,23 +67,23 @@ def check_output(path: str | os.PathLike, *, flag: str | None = "--out",
     return path
 
 
-def output_file(text: str) -> pathlib.Path:
-    """An argparse `type` for a file a program will write: `check_output` at parse time,
-    so that a bad path ends the program with argparse's one-line error before any work."""
+def _checked_argument(text: str, folder: bool) -> pathlib.Path:
     try:
-        check_output(text, flag=None)
+        check_output(text, flag=None, folder=folder)
     except OutputError as error:
         raise argparse.ArgumentTypeError(str(error)) from None
     return pathlib.Path(text)
+
+
+def output_file(text: str) -> pathlib.Path:
+    """An argparse `type` for a file a program will write: `check_output` at parse time,
+    so that a bad path ends the program with argparse's one-line error before any work."""
+    return _checked_argument(text, folder=False)
 
 
 def output_folder(text: str) -> pathlib.Path:
     """`output_file` for a folder a program will write into."""
-    try:
-        check_output(text, flag=None, folder=True)
-    except OutputError as error:
-        raise argparse.ArgumentTypeError(str(error)) from None
-    return pathlib.Path(text)
+    return _checked_argument(text, folder=True)
 
 
 class MetricsLog:

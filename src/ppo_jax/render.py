@@ -315,7 +315,7 @@ def opengl_backend(candidates: tuple[str, ...] = GL_BACKENDS, timeout: float = 6
     return None, failures
 
 
-def write_video(env: Env, trajectory: Trajectory, path: str, *, backend: str,
+def write_video(env: Env, trajectory: Trajectory, path: str | os.PathLike, *, backend: str,
                 fps: int | None = None, width: int = 480, height: int = 360) -> str:
     """Draws the trajectory with `mujoco.Renderer` under `MUJOCO_GL=backend`.
 
@@ -327,6 +327,7 @@ def write_video(env: Env, trajectory: Trajectory, path: str, *, backend: str,
     """
     import mujoco
 
+    path = os.fspath(path)
     if path.endswith(".mp4") and shutil.which("ffmpeg") is None:
         path = os.path.splitext(path)[0] + ".gif"
     fps = fps or max(1, round(1.0 / float(env.dt)))
