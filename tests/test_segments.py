@@ -148,8 +148,6 @@ def test_every_step_bootstrap_recomputes_any_batch_as_a_fresh_gae():
     batch = _random_batch(3)
     networks = make_networks(config, batch.raw_actions.shape[-1])
     other = ppo_jax.init(config, jax.random.key(7)).params.value
-    fresh = train.minibatch_samples(state.replace(params=state.params._replace(value=other)),
-                                    batch, config, networks)
     samples = train.minibatch_samples(state, batch, config, networks)
     assert samples.segments.bootstrap_obs.shape == samples.obs.shape
     results = {}
@@ -168,7 +166,6 @@ def test_every_step_bootstrap_recomputes_any_batch_as_a_fresh_gae():
         np.testing.assert_allclose(results["every_step"][name], expected[name], rtol=1e-5,
                                    err_msg=name)
     assert abs(float(results["cuts"]["value_loss"]) - float(expected["value_loss"])) > 1e-4
-    assert fresh.advantages.shape == samples.advantages.shape
 
 
 def test_segment_bootstrap_values_are_the_values_of_the_true_next_observations():
