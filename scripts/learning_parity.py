@@ -35,7 +35,7 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])  # scripts/, for benchmark.py's h
 
 import benchmark  # noqa: E402
 
-from ppo_jax.logging import output_file  # noqa: E402
+from ppo_jax.logging import output_file, write_json  # noqa: E402
 
 OUR_DIAGNOSTICS = ("entropy", "policy_std", "approx_kl", "clip_fraction", "explained_variance",
                    "value_loss", "first_ratio", "episode_return")
@@ -235,8 +235,7 @@ def main(argv: list[str] | None = None) -> int:
                       "(benchmark._first_episode_return)",
     })
     report.setdefault("runs", {})[name] = result
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(report, indent=1) + "\n")
+    write_json(path, report)  # atomic: the runs already in the file survive a crash here
     print(f"wrote {name} to {path}")
     return 0
 
