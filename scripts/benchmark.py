@@ -206,6 +206,27 @@ def _time_calls(fn, state, *, target_s: float, min_calls: int, max_calls: int):
     return state, times
 
 
+def synthetic_batch(config: Any, obs_dim: int, action_dim: int, seed: int = 0) -> Any:
+    """A `Transition` batch of the config's shape `[unroll_length, num_envs, ...]` (numpy,
+    float32) of standard normal draws and no episode ends: what the SGD phase alone is timed
+    on. Its time does not depend on the values (the phase has no data-dependent control
+    flow), only on the shapes."""
+    import numpy as np
+
+    from ppo_jax.rollout import Transition
+
+    rng = np.random.default_rng(seed)
+    shape = (config.unroll_length, config.num_envs)
+
+    def normal(*dims):
+        return rng.standard_normal(shape + dims).astype(np.float32)
+
+    return Transition(obs=normal(obs_dim), raw_actions=normal(action_dim),
+                      log_probs=normal() - 5.0, rewards=normal(),
+                      terminations=np.zeros(shape, np.float32),
+                      truncations=np.zeros(shape, np.float32), next_obs=normal(obs_dim))
+
+
 def _first_episode_return(env, act, params, key, num_envs: int, episode_length: int):
     """Mean return of every env's first episode (capped at episode_length), raw env.
 
@@ -363,13 +384,12 @@ def worker_raw(row: Row, rec: _Recorder, launched: float, budget_end: float) -> 
 def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) -> None:
     began = _now()  # main() has imported ppo_jax (and with it JAX, Brax, MuJoCo) by now
     import jax
-    import numpy as np
 
     import ppo_jax
     from ppo_jax import environments, train
     from ppo_jax.config import RESETS
     from ppo_jax.networks import make_networks
-    from ppo_jax.rollout import Transition, policy_action
+    from ppo_jax.rollout import policy_action
 
     rec.set(device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform)
     config = _ours_config(row)
@@ -441,21 +461,10 @@ def worker_ours(row: Row, rec: _Recorder, launched: float, budget_end: float) ->
 
     if row.sgd_breakdown and remaining() > 20.0:
         try:
-            rng = np.random.default_rng(0)
-            shape = (config.unroll_length, config.num_envs)
-            obs_dim = state.env_state.obs.shape[-1]
             # From the env: a state-dependent std has no log_std to read it from.
             action_dim = _raw_env(row, config.solver_loop).action_size
-
-            def normal(*dims):
-                return rng.standard_normal(shape + dims).astype(np.float32)
-
-            batch = Transition(obs=normal(obs_dim), raw_actions=normal(action_dim),
-                               log_probs=normal() - 5.0, rewards=normal(),
-                               terminations=np.zeros(shape, np.float32),
-                               truncations=np.zeros(shape, np.float32),
-                               next_obs=normal(obs_dim))
-            batch = jax.device_put(batch)
+            batch = jax.device_put(synthetic_batch(config, state.env_state.obs.shape[-1],
+                                                   action_dim))
             update = jax.jit(ppo_jax.ppo_update_fn, static_argnames=("config",))
             sgd_s, sgd_compile_s = _time_alone(row, update, state, batch, config=config)
             rec.set(sgd_s_per_iter=sgd_s, sgd_compile_s=sgd_compile_s)
@@ -618,6 +627,28 @@ def _versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             out[name] = "?"
     return out
+
+
+def device_facts() -> dict[str, Any]:
+    """What a tool's report records beside its figures: JAX's default device (`device`, its
+    kind; `platform`), the `versions` and the UTC `date`."""
+    import jax
+
+    device = jax.devices()[0]
+    return {"device": device.device_kind, "platform": device.platform,
+            "versions": _versions(),
+            "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
+
+
+def show_and_write(report: dict[str, Any], out: str | None, show: Any) -> int:
+    """`show(report)`, then the report as JSON to `out` when given; 0, a tool's exit status."""
+    from ppo_jax.logging import write_json
+
+    show(report)
+    if out is not None:
+        write_json(out, report)
+        print(f"wrote {out}")
+    return 0
 
 
 def usable_cpus() -> int:

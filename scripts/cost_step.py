@@ -31,7 +31,6 @@ does to the work before a GPU times it.
 from __future__ import annotations
 
 import argparse
-import datetime
 import functools
 import re
 import sys
@@ -41,7 +40,7 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])  # scripts/, for benchmark.py's h
 
 import benchmark  # noqa: E402
 
-from ppo_jax.logging import output_file, write_json  # noqa: E402
+from ppo_jax.logging import output_file  # noqa: E402
 
 COUNTS = ("flops", "transcendentals", "bytes accessed")
 
@@ -143,23 +142,14 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, TypeError) as error:
         print(f"cost_step.py: {error}", file=sys.stderr)
         return 2
-    import jax
-
     parts = part_costs(config)
-    device = jax.devices()[0]
     report = {
         "preset": args.preset, "changes": changes,
         "config": config.to_dict(),
         "steps_per_iteration": config.batch_size, "parts": parts,
-        "per_iteration": per_iteration(parts), "device": device.device_kind,
-        "platform": device.platform, "versions": benchmark._versions(),  # noqa: SLF001
-        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "per_iteration": per_iteration(parts), **benchmark.device_facts(),
     }
-    print_report(report)
-    if args.out is not None:
-        write_json(args.out, report)
-        print(f"wrote {args.out}")
-    return 0
+    return benchmark.show_and_write(report, args.out, print_report)
 
 
 if __name__ == "__main__":

@@ -43,6 +43,11 @@
 #              (--xla_gpu_per_fusion_autotune_cache_dir, a fresh folder each) and the raw
 #              program's optimized HLO (jit_run, *after_optimizations.txt) in out/ab_<i>/hlo, to
 #              compare processes
+#   sgd        bench_sgd.py: the SGD phase alone of SGD_PRESET (default brax_ant) on each
+#              backend of SGD_BACKENDS (default mjx; '-': none), for the variants SGD_VARIANTS (its
+#              --variants; default "base;value_dtype=bfloat16;value_dtype=bfloat16,
+#              policy_dtype=bfloat16"), SGD_ARGS beside: out/sgd_<backend>.{json,log};
+#              seconds of device time a variant, where ab spends minutes
 #   profile    profile_step.py --preset brax_ant once per variant of PROFILE_SETS (split by ';',
 #              each FIELD=VALUE,... for --set, optionally '|XLA_FLAGS' after it; default
 #              "backend=mjx;backend=generalized"): out/profile_<i> (summary only, no trace)
@@ -163,6 +168,12 @@ mujoco.__version__)" >> out/job.log 2>&1
                 tail -n 1 "out/train_$start.log" >> out/warm.txt
             done ;;
         ab) each_variant ab "${AB_SETS:-gae_unroll=1;gae_unroll=5;gae_unroll=5,sgd_unroll=4}" ab_one ;;
+        sgd) for backend in ${SGD_BACKENDS:-mjx}; do  # '-': the preset's own (a pure-JAX env)
+                local on=(--set "backend=$backend"); [ "$backend" = "-" ] && on=()
+                $py scripts/bench_sgd.py --preset "${SGD_PRESET:-brax_ant}" "${on[@]}" \
+                    --variants "${SGD_VARIANTS:-base;value_dtype=bfloat16;value_dtype=bfloat16,policy_dtype=bfloat16}" \
+                    ${SGD_ARGS:-} --out "out/sgd_$backend.json" > "out/sgd_$backend.log" 2>&1
+            done ;;
         profile) each_variant profile "${PROFILE_SETS:-backend=mjx;backend=generalized}" profile_one ;;
         xla) each_variant xla "${AB_XLA:--;--xla_gpu_autotune_level=0;--xla_gpu_enable_triton_gemm=false;--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL}" xla_one ;;
         envab) each_variant envab "${AB_ENV:--;XLA_PYTHON_CLIENT_PREALLOCATE=false;XLA_PYTHON_CLIENT_ALLOCATOR=platform}" envab_one ;;
@@ -193,7 +204,7 @@ start)
         > out/job.log
     export JOBS T1_TASKS T1_ARGS BENCH_ROWS BENCH_BUDGET BENCH_ARGS SOLVER_ARGS AB_SETS AB_XLA \
         AB_ROWS AB_ARGS AB_AUTOTUNE AB_ENV PROFILE_SETS STARTUP_PARTS \
-        PLACEMENT_ARGS TRAIN_ARGS
+        PLACEMENT_ARGS TRAIN_ARGS SGD_PRESET SGD_BACKENDS SGD_VARIANTS SGD_ARGS
     setsid nohup bash "$WORK/scripts/gpu_job.sh" run 0 < /dev/null > out/driver.log 2>&1 &
     wait_job; pack ;;
 poll) wait_job; pack ;;

@@ -993,6 +993,39 @@ def test_cost_step_counts_each_part_at_its_shapes(tmp_path, capsys):
     assert capsys.readouterr().err.startswith("cost_step.py: env: unknown environment 'brax/nope'")
 
 
+def test_bench_sgd_times_each_variant_in_rounds_and_refuses_bad_ones(tmp_path, capsys):
+    bench_sgd = _script("bench_sgd")
+    small = ["--preset", "pendulum", "--set", "num_envs=4", "--set", "unroll_length=16",
+             "--set", "num_minibatches=2", "--set", "num_epochs=2", "--rounds", "3",
+             "--target-s", "0.01"]
+    out = tmp_path / "sgd.json"
+    assert bench_sgd.main([*small, "--variants", "base;value_dtype=bfloat16;num_envs=8",
+                           "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    variants = report["variants"]
+    assert [v["changes"] for v in variants] == [{}, {"value_dtype": "bfloat16"},
+                                                {"num_envs": 8}]
+    assert [v["steps_per_iteration"] for v in variants] == [64, 64, 128]
+    for v in variants:
+        assert len(v["ms_per_round"]) == 3 and all(ms > 0 for ms in v["ms_per_round"])
+        assert v["ms_median"] == pytest.approx(sorted(v["ms_per_round"])[1])
+        assert v["compile_s"] > 0
+    assert report["base_changes"]["num_envs"] == 4 and report["platform"] == "cpu"
+    assert "value_dtype=bfloat16" in capsys.readouterr().out
+    for variants, message in [
+            ("base;;sgd_unroll=2", "variant 2 is empty"),
+            ("base;nope=1", "variant 2 ('nope=1'): PPOConfig has no field 'nope'"),
+            ("value_dtype=float64", "variant 1 (value_dtype=float64): value_dtype")]:
+        bad = tmp_path / "bad.json"
+        assert bench_sgd.main([*small, "--variants", variants, "--out", str(bad)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and message in err, err
+        assert not bad.exists()
+    with pytest.raises(SystemExit) as stopped:
+        bench_sgd.main([*small, "--rounds", "0"])
+    assert stopped.value.code == 2 and "--rounds" in capsys.readouterr().err
+
+
 def test_cost_step_counts_a_loop_body_once():
     """What the script's text says of XLA's cost analysis, checked on this JAX."""
     import jax
@@ -1013,6 +1046,7 @@ def test_cost_step_counts_a_loop_body_once():
     ("render", ["no_such_run", "--out", "{tmp}/r.html", "--video", "{bad}/v.mp4"]),
     ("evaluate", ["no_such_run", "--out", "{bad}/eval.json"]),
     ("cost_step", ["--preset", "pendulum", "--out", "{bad}/cost.json"]),
+    ("bench_sgd", ["--preset", "pendulum", "--out", "{bad}/sgd.json"]),
     ("profile_step", ["--preset", "pendulum", "--out", "{bad}/profile"]),
     ("benchmark", ["--tiny", "--out", "{bad}/bench"]),
     ("bench_reset", ["--out", "{bad}/reset.json"]),
