@@ -27,6 +27,7 @@ variant) and writes it, with the device and versions, to `--out` when given.
 from __future__ import annotations
 
 import argparse
+import re
 import statistics
 import sys
 import time
@@ -40,7 +41,7 @@ from ppo_jax.logging import output_file  # noqa: E402
 
 
 def parse_variants(text: str) -> list[dict[str, Any]]:
-    """`"base;F=V,G=W"` -> `[{}, {F: V, G: W}]`.
+    """`"base;F=V,G=W"` -> `[{}, {F: V, G: W}]`; a value may be a JSON list (`H=[64,64]`).
 
     Raises:
       ValueError: no variant, an empty one, or a bad FIELD=VALUE (named with its place).
@@ -51,7 +52,9 @@ def parse_variants(text: str) -> list[dict[str, Any]]:
         if not item:
             raise ValueError(f"--variants: variant {i + 1} is empty (use 'base' for none)")
         try:
-            variants.append({} if item == "base" else benchmark.parse_changes(item.split(",")))
+            # Split at the commas before a FIELD=, not inside a list value ([64,64]).
+            fields = re.split(r",(?=\s*[A-Za-z_]\w*\s*=)", item)
+            variants.append({} if item == "base" else benchmark.parse_changes(fields))
         except ValueError as error:
             raise ValueError(f"--variants: variant {i + 1} ({item!r}): {error}") from None
     return variants

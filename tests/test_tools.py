@@ -1012,6 +1012,8 @@ def test_bench_sgd_times_each_variant_in_rounds_and_refuses_bad_ones(tmp_path, c
         assert v["compile_s"] > 0
     assert report["base_changes"]["num_envs"] == 4 and report["platform"] == "cpu"
     assert "value_dtype=bfloat16" in capsys.readouterr().out
+    assert bench_sgd.parse_variants("base;policy_hidden=[32,32],value_dtype=bfloat16") == [
+        {}, {"policy_hidden": [32, 32], "value_dtype": "bfloat16"}]
     for variants, message in [
             ("base;;sgd_unroll=2", "variant 2 is empty"),
             ("base;nope=1", "variant 2 ('nope=1'): PPOConfig has no field 'nope'"),
