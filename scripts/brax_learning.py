@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         if value >= args.threshold:
             raise _Reached
 
-    env = benchmark._raw_env(row)
+    env = benchmark._raw_env(row, "scan")  # Brax's own step, as a user of its trainer gets it
     try:
         brax_ppo.train(environment=env, num_timesteps=args.steps, num_evals=args.num_evals,
                        progress_fn=progress_fn, seed=args.seed, **kwargs)

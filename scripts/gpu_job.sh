@@ -19,6 +19,9 @@
 #   cache      benchmark.py twice with one --compile-cache: a cold and a warm start (BENCH_ROWS)
 #   startpair  ppo-jax-train on ant/generalized, 2 iterations, cold and warm compile cache
 #   solver     bench_solver_loop.py (SOLVER_ARGS)
+#   brax       brax_learning.py (BRAX_ARGS, default "--env ant --backend generalized"): Brax's own
+#              PPO to an eval return of 6,000, for a learning check's time beside it:
+#              out/brax_learning.json, out/brax.log
 #   envab      benchmark.py --no-brax on AB_ROWS with AB_ARGS (as ab) once per variant of AB_ENV:
 #              variants split by ';', each a space-separated list of VAR=VALUE set in that
 #              process's environment ('-': none; default: none, no preallocation, the platform
@@ -75,10 +78,11 @@ wait_job() {  # packs every 60 s too, in case the call is cut short
     done
 }
 
-set_flags() {  # `set_flags "F=V,G=W"` -> the array sets=(--set F=V --set G=W)
+set_flags() {  # `set_flags "F=V,G=[1,2]"` -> the array sets=(--set F=V --set G=[1,2])
+    # Split at the commas before a FIELD=, not inside a list value (as bench_sgd.py does).
     sets=(); local fields f
-    IFS=',' read -ra fields <<< "$1"
-    for f in "${fields[@]}"; do sets+=(--set "$f"); done
+    mapfile -t fields < <(printf '%s\n' "$1" | sed -E 's/,[[:space:]]*([A-Za-z_][A-Za-z0-9_]*=)/\n\1/g')
+    for f in "${fields[@]}"; do [ -n "$f" ] && sets+=(--set "$f"); done
 }
 
 # `each_variant NAME "V1;V2;..." FUNC`: `FUNC VARIANT out/NAME_<i>` once per variant, in
@@ -184,6 +188,8 @@ mujoco.__version__)" >> out/job.log 2>&1
                     ${STARTUP_PARTS:+--parts "$STARTUP_PARTS"} \
                     --out "out/startup_$backend.json" > "out/startup_$backend.log" 2>&1
             done ;;
+        brax) $py scripts/brax_learning.py ${BRAX_ARGS:---env ant --backend generalized} \
+                --out out/brax_learning.json > out/brax.log 2>&1 ;;
         solver) $py scripts/bench_solver_loop.py --out out/solver_loop.json ${SOLVER_ARGS:-} \
                 > out/solver.log 2>&1 ;;
         *) echo "unknown job $job" >> out/job.log ;;

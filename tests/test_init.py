@@ -147,13 +147,29 @@ def test_bfloat16_hidden_layers_keep_float32_parameters_outputs_and_gradients(st
 
 def test_network_dtype_is_checked_by_name_and_refuses_a_float32_algorithm():
     with pytest.raises(ValueError, match="^value_dtype: got 'bf16'; choose one of: float32, "
-                       "bfloat16$"):
+                       "bfloat16, auto$"):
         PPOConfig(value_dtype="bf16")
     with pytest.raises(ValueError, match="^policy_precision: must be 'default' with "
                        "policy_dtype='bfloat16'"):
         PPOConfig(policy_dtype="bfloat16", policy_precision="TF32_TF32_F32")
     networks = make_networks(PPOConfig(policy_dtype="bfloat16", value_dtype="bfloat16"), 1)
     assert networks.policy.dtype == networks.value.dtype == "bfloat16"
+
+
+def test_auto_network_dtype_is_bfloat16_on_an_accelerator_and_float32_on_the_cpu(monkeypatch):
+    import ppo_jax
+    config = ppo_jax.make_config("brax_ant")  # the preset's value net: "auto"
+    assert (config.policy_dtype, config.value_dtype) == ("float32", "auto")
+    assert make_networks(config, 8).value.dtype == "float32"  # this CPU
+    for platform in ("gpu", "tpu"):
+        monkeypatch.setattr(jax, "default_backend", lambda platform=platform: platform)
+        networks = make_networks(config, 8)
+        assert (networks.policy.dtype, networks.value.dtype) == ("float32", "bfloat16")
+    # Named dtypes are themselves on every platform.
+    assert make_networks(PPOConfig(value_dtype="float32"), 1).value.dtype == "float32"
+    with pytest.raises(ValueError, match="^value_precision: must be 'default' with "
+                       "value_dtype='auto'"):
+        PPOConfig(value_dtype="auto", value_precision="BF16_BF16_F32")
 
 
 def test_training_with_bfloat16_networks_runs_and_starts_at_ratio_one():

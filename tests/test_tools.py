@@ -1100,3 +1100,43 @@ def test_plot_refuses_a_group_field_no_run_has(run_dir, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("plot: --group-by: no run's config has the field(s) colour;")
     assert not os.path.exists(out)
+
+
+def test_brax_learning_gives_brax_its_own_env_and_stops_at_the_threshold(tmp_path, monkeypatch,
+                                                                        capsys):
+    """scripts/brax_learning.py up to Brax's train(), which is replaced by one that reports
+    three evals: the run ends at the first at or above the threshold, and the report keeps
+    the evals up to it."""
+    brax_learning = _script("brax_learning")
+    brax_learning.benchmark._install_brax_shim()
+    from brax.training.agents.ppo import train as brax_ppo
+    seen = {}
+
+    def fake_train(environment, num_timesteps, num_evals, progress_fn, seed, **kwargs):
+        seen.update(env=environment, steps=num_timesteps, kwargs=kwargs)
+        for step, value in ((0, -30.0), (1000, 6500.0), (2000, 7000.0)):
+            progress_fn(step, {"eval/episode_reward": value})
+
+    monkeypatch.setattr(brax_ppo, "train", fake_train)
+    out = tmp_path / "brax.json"
+    assert brax_learning.main(["--env", "ant", "--backend", "generalized", "--steps", "5000",
+                               "--out", str(out)]) == 0
+    assert seen["env"].action_size == 8 and seen["steps"] == 5000
+    assert seen["kwargs"]["num_envs"] == ppo_jax.make_config("brax_ant").num_envs
+    report = json.loads(out.read_text())
+    assert [e["eval_return"] for e in report["evals"]] == [-30.0, 6500.0]
+    assert report["reached_at_steps"] == 1000
+    assert "reached at 1,000 steps" in capsys.readouterr().out
+
+
+def test_gpu_job_set_flags_splits_at_the_commas_before_a_field():
+    """scripts/gpu_job.sh's `set_flags` (AB_SETS, PROFILE_SETS): one --set per FIELD=VALUE, a
+    JSON list value kept whole."""
+    script = Path(ROOT, "scripts", "gpu_job.sh").read_text()
+    function = re.search(r"^set_flags\(\) \{.*?^\}", script, re.S | re.M).group(0)
+    run = subprocess.run(
+        ["bash", "-c", function + '\nset_flags "$1"; printf "%s\\n" "${sets[@]}"', "-",
+         "policy_hidden=[32,32],value_dtype=bfloat16, sgd_unroll=4"],
+        capture_output=True, text=True, check=True)
+    assert run.stdout.splitlines() == ["--set", "policy_hidden=[32,32]", "--set",
+                                       "value_dtype=bfloat16", "--set", "sgd_unroll=4"]

@@ -33,8 +33,9 @@ OBS_STATS_UPDATES = ("after", "before")
 MATMUL_PRECISIONS = ("default", "F32_F32_F32", "TF32_TF32_F32", "TF32_TF32_F32_X3",
                      "BF16_BF16_F32", "BF16_BF16_F32_X3", "BF16_BF16_F32_X6",
                      "BF16_BF16_F32_X9")
-# The networks' hidden layers' compute dtype (parameters stay float32).
-NETWORK_DTYPES = ("float32", "bfloat16")
+# The networks' hidden layers' compute dtype (parameters stay float32); "auto" is bfloat16
+# on an accelerator and float32 on the CPU (networks.network_dtype).
+NETWORK_DTYPES = ("float32", "bfloat16", "auto")
 RECOMPUTE_BOOTSTRAPS = ("cuts", "every_step")
 
 
@@ -209,7 +210,9 @@ class PPOConfig:
     policy_dtype: str = _field(
         "float32", "the policy network's hidden layers compute in this dtype: 'float32' or "
         "'bfloat16' (their inputs, products and activations, and the gradients through them; "
-        "the parameters, the optimizer and the output layer stay float32)")
+        "the parameters, the optimizer and the output layer stay float32), or 'auto': "
+        "bfloat16 on a GPU or TPU, float32 on the CPU (whose XLA backend runs bfloat16 "
+        "products slower than float32 ones)")
     value_dtype: str = _field(
         "float32", "the value network's hidden layers' dtype, as policy_dtype")
     # Run.
@@ -477,6 +480,15 @@ PRESETS: dict[str, dict[str, Any]] = {
         gae_segment_length=5, gae_unroll=5,
         env="brax/ant", num_envs=4096, unroll_length=80, num_epochs=4, total_steps=50_000_000,
         gamma=0.97, entropy_coef=1e-2, reward_scaling=10.0,
+        # The value net's hidden layers in bfloat16 on a GPU (float32 on the CPU). NVIDIA
+        # H200, 2026-12-24: the SGD phase alone 72.0 -> 54.2 ms an iteration on mjx, and
+        # ours/raw 0.734 -> 0.779 (mjx) and 0.730 -> 0.753 (generalized) in a process each;
+        # generalized Ant still passed an eval return of 6,000 (66.6 s and 77.3 s on the run's
+        # clock, two runs of seed 0, against Brax's 142.3 s on the same card that session;
+        # benchmarks/RESULTS.md, "The value net in bfloat16"). The policy stays float32: in
+        # bfloat16 too it took 1.3-2.6 ms more off the SGD phase alone, but the two whole-step
+        # runs of it on mjx were 44-48 ms an iteration slower, unexplained so far.
+        value_dtype="auto",
     ),
     # HalfCheetah: 2048 envs, batch 512, 32 minibatches, unroll 20, 8 epochs, gamma 0.95,
     # entropy 1e-3, reward scaling 1: 512*32/2048 = 8 unrolls of 20 -> 160 steps.

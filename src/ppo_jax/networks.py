@@ -198,6 +198,16 @@ def network_precision(field: str, precision: str) -> str:
     return precision
 
 
+def network_dtype(dtype: str) -> str:
+    """The hidden layers' compute dtype a config's `policy_dtype`/`value_dtype` gives on JAX's
+    default backend: "auto" is "bfloat16" on an accelerator and "float32" on the CPU, whose
+    XLA backend converts around each bfloat16 product and so runs it slower than float32;
+    "float32" and "bfloat16" are themselves everywhere."""
+    if dtype != "auto":
+        return dtype
+    return "float32" if jax.default_backend() == "cpu" else "bfloat16"
+
+
 @functools.cache
 def _refusal(precision: str, platform: str) -> str | None:
     """The first line of the backend's error for a small product at `precision`, or None
@@ -217,8 +227,8 @@ def make_networks(config: Any, action_dim: int) -> Networks:
                               config.init_log_std, config.policy_std, config.min_std,
                               config.kernel_init,
                               network_precision("policy_precision", config.policy_precision),
-                              config.policy_dtype),
+                              network_dtype(config.policy_dtype)),
         value=ValueNetwork(tuple(config.value_hidden), config.activation, config.kernel_init,
                            network_precision("value_precision", config.value_precision),
-                           config.value_dtype),
+                           network_dtype(config.value_dtype)),
     )
