@@ -33,8 +33,6 @@ import time
 from types import ModuleType
 from typing import Any
 
-import jax
-
 sys.path.insert(0, __file__.rsplit("/", 1)[0])  # scripts/, for benchmark.py's helpers
 
 import benchmark  # noqa: E402
@@ -140,9 +138,8 @@ def main(argv: list[str] | None = None) -> int:
     report = {
         "preset": args.preset, "env": base.env, "total_steps": args.total_steps,
         "repeats": args.repeats, "compare_rev": args.compare_rev,
-        "device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
-        "machine": f"{platform.machine()}, {benchmark.usable_cpus()} cores",
-        "date": time.strftime("%Y-%m-%d"), "jax": jax.__version__, "configs": results,
+        **benchmark.device_facts(),
+        "machine": f"{platform.machine()}, {benchmark.usable_cpus()} cores", "configs": results,
     }
     write_json(args.out, report)
     for result in results:
@@ -155,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
                          f"[{overhead['min'] * 100:+.1f}%, {overhead['max'] * 100:+.1f}%]"
                          if overhead else "")
                 print(f"  {variant:>45}: {value * 1e3:8.2f} ms per iteration{extra}")
-    print(f"({report['device']}, jax {report['jax']}); wrote {args.out}")
+    print(f"({report['device']}, jax {report['versions']['jax']}); wrote {args.out}")
     return 0
 
 

@@ -33,10 +33,14 @@ import time
 import jax
 import jax.numpy as jnp
 
-import ppo_jax
-from ppo_jax import environments, rollout, train
-from ppo_jax.config import RESETS
-from ppo_jax.logging import output_file, write_json
+sys.path.insert(0, __file__.rsplit("/", 1)[0])  # scripts/, for benchmark.py's helpers
+
+import benchmark  # noqa: E402
+
+import ppo_jax  # noqa: E402
+from ppo_jax import environments, rollout, train  # noqa: E402
+from ppo_jax.config import RESETS  # noqa: E402
+from ppo_jax.logging import output_file, write_json  # noqa: E402
 
 DEFAULT_TASKS = ("brax/inverted_double_pendulum?backend=mjx",
                  "brax/inverted_pendulum?backend=mjx", "brax/hopper?backend=generalized")
@@ -187,9 +191,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"{ratio:.2f} ({part})" for part, ratio in row["random_over_rollout"].items())
                 + f"; a 1M-step run {row['run_seconds_saved_by_rollout']:.0f} s shorter with "
                 "rollout resets", flush=True)
-    report = {"device": jax.devices()[0].device_kind, "platform": jax.default_backend(),
-              "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-              "jax": jax.__version__, "rows": rows}
+    report = {**benchmark.device_facts(), "rows": rows}
     write_json(args.out, report)
     print(f"wrote {args.out} ({report['platform']}: {report['device']})")
     return 0

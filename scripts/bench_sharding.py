@@ -18,9 +18,13 @@ import time
 
 import jax
 
-import ppo_jax
-from ppo_jax import sharding
-from ppo_jax.logging import output_file, write_json
+sys.path.insert(0, __file__.rsplit("/", 1)[0])  # scripts/, for benchmark.py's helpers
+
+import benchmark  # noqa: E402
+
+import ppo_jax  # noqa: E402
+from ppo_jax import sharding  # noqa: E402
+from ppo_jax.logging import output_file, write_json  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -62,8 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     report = {
         "preset": args.preset, "env": config.env, "backend": config.backend,
         "num_envs": config.num_envs, "batch_size": config.batch_size,
-        "device": jax.devices()[0].device_kind, "platform": jax.default_backend(),
-        "date": time.strftime("%Y-%m-%d"), "jax": jax.__version__, "calls": args.calls,
+        **benchmark.device_facts(), "calls": args.calls,
         "median_seconds_per_iteration": medians, "overhead": sharded / plain - 1.0,
     }
     write_json(args.out, report)

@@ -35,9 +35,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ppo_jax import environments
-from ppo_jax.config import SOLVER_LOOPS
-from ppo_jax.logging import output_file, write_json
+sys.path.insert(0, __file__.rsplit("/", 1)[0])  # scripts/, for benchmark.py's helpers
+
+import benchmark  # noqa: E402
+
+from ppo_jax import environments  # noqa: E402
+from ppo_jax.config import SOLVER_LOOPS  # noqa: E402
+from ppo_jax.logging import output_file, write_json  # noqa: E402
 
 DEFAULT_TASKS = ("brax/halfcheetah", "brax/hopper", "brax/walker2d")  # Table 1's generalized
 
@@ -139,9 +143,7 @@ def _report(rows: list[dict], table1_steps: float) -> dict:
     `table1_steps` a task over those rows, and the faster loop."""
     table1 = {loop: sum(table1_steps / row[loop]["sps"] for row in rows)
               for loop in SOLVER_LOOPS}
-    return {"device": jax.devices()[0].device_kind, "platform": jax.default_backend(),
-            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-            "jax": jax.__version__, "rows": rows, "table1_env_seconds": table1,
+    return {**benchmark.device_facts(), "rows": rows, "table1_env_seconds": table1,
             "faster": min(table1, key=table1.get)}
 
 

@@ -14,7 +14,6 @@ included), and the run stops at the first eval at or above `--threshold`.
 from __future__ import annotations
 
 import argparse
-import datetime
 import sys
 import time
 
@@ -46,7 +45,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=output_file, default="benchmarks/brax_learning.json")
     args = parser.parse_args(argv)
 
-    import jax
 
     benchmark._install_brax_shim()
     from brax.training.agents.ppo import train as brax_ppo
@@ -81,9 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         "threshold": args.threshold, "evals": evals,
         "reached_at_steps": reached and reached["steps"],
         "reached_at_wall_s": reached and reached["wall_s"],
-        "device": jax.devices()[0].device_kind,
-        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-        "versions": benchmark._versions(),
+        **benchmark.device_facts(),
     }
     write_json(args.out, report)
     print(f"threshold {args.threshold:g}: " + (

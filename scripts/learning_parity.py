@@ -211,7 +211,6 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:
         parser.error(f"--set: {error}")
 
-    import jax
 
     name = args.name or "_".join([args.run] + [f"{k}={v}" for k, v in changes.items()]
                                  + (["brax_advantages"] if args.brax_advantages else []))
@@ -223,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     report = json.loads(path.read_text()) if path.exists() else {}
     report.update({
         "machine": f"{benchmark.usable_cpus()}-core {platform.machine()} CPU",
-        "device": jax.devices()[0].device_kind, "versions": benchmark._versions(),  # noqa: SLF001
+        **benchmark.device_facts(),
         "env": args.env, "backend": args.backend, "preset": args.preset,
         "shape": {"num_envs": args.num_envs, "brax_unroll_length": args.brax_unroll,
                   "unrolls_per_env": args.unrolls_per_env,

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import bisect
-import datetime
 import glob
 import json
 import os
@@ -232,9 +231,7 @@ def profile(config: Any, iterations: int, out: Path) -> dict[str, Any]:
         raise RuntimeError(f"the trace {paths[-1]} holds no kernel events (on a GPU: is "
                            "CUPTI, the profiler's CUDA library, installed?)")
     summary = summarize(events, names, iterations, wall, source)
-    device = jax.devices()[0]
-    summary.update(device=device.device_kind, platform=device.platform,
-                   compile_s=round(compile_s, 2), steps_per_iteration=config.batch_size,
+    summary.update(compile_s=round(compile_s, 2), steps_per_iteration=config.batch_size,
                    trace=str(Path(paths[-1]).relative_to(out)))
     return summary
 
@@ -285,9 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     summary.update(preset=args.preset, changes=changes,
                    xla_flags=os.environ.get("XLA_FLAGS", ""),
-                   versions=benchmark._versions(),  # noqa: SLF001
-                   date=datetime.datetime.now(datetime.timezone.utc).strftime(
-                       "%Y-%m-%d %H:%M UTC"))
+                   **benchmark.device_facts())
     (args.out / "profile.json").write_text(json.dumps(summary, indent=1) + "\n")
     print_summary(summary)
     print(f"wrote {args.out / 'profile.json'}")

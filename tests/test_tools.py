@@ -29,6 +29,8 @@ from ppo_jax import plotting, render, transfer
 from ppo_jax.runner import train_and_log
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# What every tool's report records beside its figures (benchmark.device_facts).
+DEVICE_FACTS = {"device", "platform", "versions", "date"}
 SCALARS = ("episode_return", "policy_loss", "value_loss", "approx_kl", "kl_final",
            "clip_fraction", "entropy", "sps", "wall_s")
 
@@ -700,7 +702,9 @@ def test_bench_reset_times_every_mode_and_writes_the_report(tmp_path, capsys):
     bench = _script("bench_reset")
     assert bench.main(["--tasks", "pendulum", "--lanes", "2", "--calls", "2",
                        "--out", str(out)]) == 0
-    (row,) = json.loads(out.read_text())["rows"]
+    report = json.loads(out.read_text())
+    assert DEVICE_FACTS <= report.keys() and report["platform"] == "cpu"
+    (row,) = report["rows"]
     assert set(row["median_seconds"]) == {f"{mode} {part}" for mode in ("random", "rollout",
                                                                         "cached")
                                           for part in ("env", "rollout", "iteration")}
@@ -777,7 +781,7 @@ def test_bench_solver_loop_keeps_the_rows_of_a_cut_off_run(tmp_path, monkeypatch
     report = json.loads(out.read_text())
     assert [row["task"] for row in report["rows"]] == ["brax/hopper"]
     assert report["table1_env_seconds"] == {"while": 4.0, "scan": 8.0, "parallel": 2.0}
-    assert report["faster"] == "parallel"
+    assert report["faster"] == "parallel" and DEVICE_FACTS <= report.keys()
 
 
 def test_check_solver_precision_rounds_to_tf32_and_refuses_bad_input(capsys):
@@ -835,7 +839,9 @@ def test_learning_parity_runs_ours_and_records_the_run(tmp_path, capsys):
                         "--num-envs", "4", "--brax-unroll", "4", "--unrolls-per-env", "2",
                         "--num-minibatches", "2", "--epochs", "1", "--updates", "2",
                         "--eval-every", "1", "--eval-envs", "2", "--out", str(out)]) == 0
-    run = json.loads(out.read_text())["runs"]["ours_gae_unroll=2_brax_advantages"]
+    report = json.loads(out.read_text())
+    assert DEVICE_FACTS <= report.keys()
+    run = report["runs"]["ours_gae_unroll=2_brax_advantages"]
     assert run["config"]["gae_unroll"] == 2 and run["brax_advantages"]
     assert [e["steps"] for e in run["evals"]] == [0, 32, 64]
     assert all(math.isfinite(e["eval_return"]) for e in run["evals"])
@@ -882,6 +888,7 @@ def test_profile_step_attributes_kernels_to_the_library_scopes(tmp_path, capsys)
                          "num_epochs=2", "--iterations", "2", "--out", str(out)])
     assert code == 0
     summary = json.loads((out / "profile.json").read_text())
+    assert DEVICE_FACTS <= summary.keys()
     assert summary["iterations"] == 2 and len(summary["wall_ms"]) == 2
     assert 0 < summary["busy_ms"] <= summary["span_ms"] + 1e-6
     # Every scope of one iteration ran some kernel (the CPU's thunks stand in for kernels).
@@ -1125,7 +1132,7 @@ def test_brax_learning_gives_brax_its_own_env_and_stops_at_the_threshold(tmp_pat
     assert seen["kwargs"]["num_envs"] == ppo_jax.make_config("brax_ant").num_envs
     report = json.loads(out.read_text())
     assert [e["eval_return"] for e in report["evals"]] == [-30.0, 6500.0]
-    assert report["reached_at_steps"] == 1000
+    assert report["reached_at_steps"] == 1000 and DEVICE_FACTS <= report.keys()
     assert "reached at 1,000 steps" in capsys.readouterr().out
 
 
