@@ -1,8 +1,11 @@
-"""The SGD phase alone, timed for several variants of a preset in one process.
+"""The SGD phase alone, or the whole update step, timed for several variants of a preset
+in one process.
 
     python scripts/bench_sgd.py --preset brax_ant \\
         --variants "base;value_dtype=bfloat16;value_dtype=bfloat16,policy_dtype=bfloat16"
     python scripts/bench_sgd.py --preset pendulum --set num_envs=8 --variants "base;sgd_unroll=2"
+    python scripts/bench_sgd.py --preset brax_ant --set backend=mjx --phase step \\
+        --variants "base;policy_dtype=bfloat16"
 
 The SGD phase is `ppo_update` (the batch's values and GAE, then every epoch's minibatch
 steps) on a batch of the preset's shape `[unroll_length, num_envs]`: what a training
@@ -12,6 +15,12 @@ Without the rollout and the env's physics, a change to the learning half (the ne
 dtypes or precisions, unrolls, minibatch shapes) is timed in seconds of device time
 instead of a training run's minutes: `scripts/benchmark.py --quick` times a whole
 iteration, one process a variant.
+
+`--phase step` times the whole update step instead (`make_update_step`: the rollout on the
+preset's env, then the SGD phase), each variant from its own `init` state and each call
+taking the state the one before returned, so the variants' whole iterations compare in one
+process, on one device, interleaved in rounds: what a learning-half change does to the
+fused program, without the processes and machines an A/B of `benchmark.py` runs spans.
 
 `--variants` lists the variants, split by ';', each a comma-separated list of FIELD=VALUE
 over the preset and its `--set` changes ('base': none). Each variant is compiled once; then
@@ -86,8 +95,12 @@ def label(changes: dict[str, Any]) -> str:
     return ",".join(f"{k}={v}" for k, v in changes.items()) or "base"
 
 
-def prepare(configs: list[Any]) -> list[dict[str, Any]]:
-    """Each variant's compiled SGD phase, its state and batch, and its compile seconds."""
+PHASES = ("sgd", "step")
+
+
+def prepare(configs: list[Any], phase: str = "sgd") -> list[dict[str, Any]]:
+    """Each variant's compiled program (`phase` "sgd": `ppo_update` on a synthetic batch;
+    "step": the whole update step), its state and arguments, and its compile seconds."""
     import jax
 
     import ppo_jax
@@ -106,13 +119,18 @@ def prepare(configs: list[Any]) -> list[dict[str, Any]]:
             states.append((shapes, state))
         # The variant's own coefficients (traced values, the same shapes).
         state = state.replace(hyper=config.hyperparams())
-        action_size = environments.make_env_from_config(config).action_size
-        batch = jax.device_put(benchmark.synthetic_batch(
-            config, state.env_state.obs.shape[-1], action_size))
+        if phase == "step":
+            args: tuple[Any, ...] = ()
+            program = ppo_jax.make_update_step(config).lower(state)
+        else:
+            action_size = environments.make_env_from_config(config).action_size
+            args = (jax.device_put(benchmark.synthetic_batch(
+                config, state.env_state.obs.shape[-1], action_size)),)
+            program = update.lower(state, *args, config=config)
         t = time.perf_counter()
-        compiled = update.lower(state, batch, config=config).compile()
+        compiled = program.compile()
         compile_s = time.perf_counter() - t
-        prepared.append({"compiled": compiled, "state": state, "batch": batch,
+        prepared.append({"compiled": compiled, "state": state, "args": args,
                          "compile_s": compile_s})
     return prepared
 
@@ -128,7 +146,7 @@ def time_rounds(prepared: list[dict[str, Any]], rounds: int, target_s: float
             p = prepared[i]
 
             def call(carry, p=p):
-                return p["compiled"](carry[0], p["batch"])
+                return p["compiled"](carry[0], *p["args"])
 
             start = call((p["state"],))  # one untimed call: the first one's warm-up
             _, calls = benchmark._time_calls(call, start, target_s=target_s,  # noqa: SLF001
@@ -138,7 +156,8 @@ def time_rounds(prepared: list[dict[str, Any]], rounds: int, target_s: float
 
 
 def print_report(report: dict[str, Any]) -> None:
-    print(f"{report['device']}: the SGD phase of {report['preset']} "
+    what = "the SGD phase" if report["phase"] == "sgd" else "the whole update step"
+    print(f"{report['device']}: {what} of {report['preset']} "
           f"({report['steps_per_iteration']:,} steps an iteration; base changes "
           f"{label(report['base_changes'])}), {report['rounds']} rounds")
     first = report["variants"][0]["ms_median"]
@@ -154,6 +173,9 @@ def main(argv: list[str] | None = None) -> int:
     benchmark.add_preset_flags(parser)
     parser.add_argument("--variants", default="base",
                         help="';'-separated variants, each FIELD=VALUE,... ('base': none)")
+    parser.add_argument("--phase", choices=PHASES, default="sgd",
+                        help="sgd: the SGD phase alone on a synthetic batch (default); step: "
+                             "the whole update step, rollout included")
     parser.add_argument("--rounds", type=int, default=2, help="timing rounds (default 2)")
     parser.add_argument("--target-s", type=float, default=2.0,
                         help="seconds of calls a variant a round, at least 3 calls")
@@ -170,10 +192,11 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, TypeError) as error:
         print(f"bench_sgd.py: {error}", file=sys.stderr)
         return 2
-    prepared = prepare(configs)
+    prepared = prepare(configs, args.phase)
     seconds = time_rounds(prepared, args.rounds, args.target_s)
     report = {
-        "preset": args.preset, "base_changes": base, "rounds": args.rounds,
+        "preset": args.preset, "phase": args.phase, "base_changes": base,
+        "rounds": args.rounds,
         "steps_per_iteration": configs[0].batch_size,
         "variants": [{"changes": changes, "label": label(changes),
                       "steps_per_iteration": config.batch_size,

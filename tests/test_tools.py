@@ -1000,11 +1000,14 @@ def test_cost_step_counts_each_part_at_its_shapes(tmp_path, capsys):
     assert capsys.readouterr().err.startswith("cost_step.py: env: unknown environment 'brax/nope'")
 
 
+# bench_sgd.py on a small pendulum, timed briefly.
+_SGD_SMALL = ["--preset", "pendulum", "--set", "num_envs=4", "--set", "unroll_length=16",
+              "--set", "num_minibatches=2", "--set", "num_epochs=2", "--target-s", "0.01"]
+
+
 def test_bench_sgd_times_each_variant_in_rounds_and_refuses_bad_ones(tmp_path, capsys):
     bench_sgd = _script("bench_sgd")
-    small = ["--preset", "pendulum", "--set", "num_envs=4", "--set", "unroll_length=16",
-             "--set", "num_minibatches=2", "--set", "num_epochs=2", "--rounds", "3",
-             "--target-s", "0.01"]
+    small = [*_SGD_SMALL, "--rounds", "3"]
     out = tmp_path / "sgd.json"
     assert bench_sgd.main([*small, "--variants", "base;value_dtype=bfloat16;num_envs=8",
                            "--out", str(out)]) == 0
@@ -1033,6 +1036,29 @@ def test_bench_sgd_times_each_variant_in_rounds_and_refuses_bad_ones(tmp_path, c
     with pytest.raises(SystemExit) as stopped:
         bench_sgd.main([*small, "--rounds", "0"])
     assert stopped.value.code == 2 and "--rounds" in capsys.readouterr().err
+
+
+def test_bench_sgd_phase_step_times_whole_update_steps_in_one_process(tmp_path, capsys):
+    bench_sgd = _script("bench_sgd")
+    out = tmp_path / "step.json"
+    assert bench_sgd.main([*_SGD_SMALL, "--phase", "step", "--rounds", "2",
+                           "--variants", "base;sgd_unroll=2", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["phase"] == "step" and [v["label"] for v in report["variants"]] == [
+        "base", "sgd_unroll=2"]
+    assert all(len(v["ms_per_round"]) == 2 and v["compile_s"] > 0 for v in report["variants"])
+    assert "the whole update step of pendulum" in capsys.readouterr().out
+    # The step's program is the update step's: it returns the state and the iteration's
+    # metrics, and advances the iteration count.
+    config = ppo_jax.make_config("pendulum", num_envs=4, unroll_length=16, num_minibatches=2,
+                                 num_epochs=2)
+    (prepared,) = bench_sgd.prepare([config], "step")
+    state, metrics = prepared["compiled"](prepared["state"])
+    assert int(state.iteration) == int(prepared["state"].iteration) + 1
+    assert "episode_return" in metrics
+    with pytest.raises(SystemExit) as stopped:
+        bench_sgd.main(["--preset", "pendulum", "--phase", "rollout"])
+    assert stopped.value.code == 2 and "--phase" in capsys.readouterr().err
 
 
 def test_cost_step_counts_a_loop_body_once():
