@@ -45,7 +45,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=output_file, default="benchmarks/brax_learning.json")
     args = parser.parse_args(argv)
 
-
     benchmark._install_brax_shim()
     from brax.training.agents.ppo import train as brax_ppo
 

@@ -211,7 +211,6 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:
         parser.error(f"--set: {error}")
 
-
     name = args.name or "_".join([args.run] + [f"{k}={v}" for k, v in changes.items()]
                                  + (["brax_advantages"] if args.brax_advantages else []))
     result = run_brax(args) if args.run == "brax" else run_ours(args, changes)
