@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import bisect
 import glob
-import json
 import os
 import re
 import sys
@@ -42,7 +41,7 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])  # scripts/, for benchmark.py's h
 
 import benchmark  # noqa: E402
 
-from ppo_jax.logging import output_folder  # noqa: E402
+from ppo_jax.logging import output_folder, write_json  # noqa: E402
 
 # Innermost first: a kernel belongs to the first of these its op name contains.
 SCOPES = ("physics", "policy", "env_step", "acting", "loss_grad", "optimizer", "sgd",
@@ -283,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     summary.update(preset=args.preset, changes=changes,
                    xla_flags=os.environ.get("XLA_FLAGS", ""),
                    **benchmark.device_facts())
-    (args.out / "profile.json").write_text(json.dumps(summary, indent=1) + "\n")
+    write_json(args.out / "profile.json", summary)  # atomic, as every tool's report
     print_summary(summary)
     print(f"wrote {args.out / 'profile.json'}")
     return 0
