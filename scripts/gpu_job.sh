@@ -48,9 +48,10 @@
 #              compare processes
 #   sgd        bench_sgd.py: the SGD phase alone of SGD_PRESET (default brax_ant) on each
 #              backend of SGD_BACKENDS (default mjx; '-': none), for the variants SGD_VARIANTS (its
-#              --variants; default "base;value_dtype=float32;policy_dtype=bfloat16;
-#              sgd_unroll=2"), SGD_ARGS beside (SGD_ARGS="--phase step": the whole update
-#              step, rollout included, the variants in one process): out/sgd_<backend>.{json,log};
+#              --variants; default "base;policy_dtype=bfloat16;sgd_unroll=4;
+#              policy_dtype=bfloat16,sgd_unroll=4"), SGD_ARGS beside (SGD_ARGS="--phase
+#              step": the whole update step, rollout included, the variants in one
+#              process): out/sgd_<backend>.{json,log};
 #              seconds of device time a variant, where ab spends minutes
 #   profile    profile_step.py --preset brax_ant once per variant of PROFILE_SETS (split by ';',
 #              each FIELD=VALUE,... for --set, optionally '|XLA_FLAGS' after it; default
@@ -176,7 +177,7 @@ mujoco.__version__)" >> out/job.log 2>&1
         sgd) for backend in ${SGD_BACKENDS:-mjx}; do  # '-': the preset's own (a pure-JAX env)
                 local on=(--set "backend=$backend"); [ "$backend" = "-" ] && on=()
                 $py scripts/bench_sgd.py --preset "${SGD_PRESET:-brax_ant}" "${on[@]}" \
-                    --variants "${SGD_VARIANTS:-base;value_dtype=float32;policy_dtype=bfloat16;sgd_unroll=2}" \
+                    --variants "${SGD_VARIANTS:-base;policy_dtype=bfloat16;sgd_unroll=4;policy_dtype=bfloat16,sgd_unroll=4}" \
                     ${SGD_ARGS:-} --out "out/sgd_$backend.json" > "out/sgd_$backend.log" 2>&1
             done ;;
         profile) each_variant profile "${PROFILE_SETS:-backend=mjx;backend=generalized}" profile_one ;;

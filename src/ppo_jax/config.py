@@ -486,9 +486,15 @@ PRESETS: dict[str, dict[str, Any]] = {
         # generalized Ant still passed an eval return of 6,000 (66.6 s and 77.3 s on the run's
         # clock, two runs of seed 0, against Brax's 142.3 s on the same card that session;
         # benchmarks/RESULTS.md, "The value net in bfloat16"). The policy stays float32: in
-        # bfloat16 too it took 1.3-2.6 ms more off the SGD phase alone, but the two whole-step
-        # runs of it on mjx were 44-48 ms an iteration slower, unexplained so far.
+        # bfloat16 too, the whole step in one process (bench_sgd.py --phase step, H200,
+        # 2026-12-24) took 0.7 ms (mjx) and 4.1 ms (generalized) off an iteration of
+        # 288-416 ms, and no learning run of it has been compared with Brax's.
         value_dtype="auto",
+        # Two minibatch steps per pass of the SGD loop (the same updates): the whole step in
+        # one process, H200, 2026-12-24, 288.5 -> 282.9 ms an iteration (mjx) and 415.9 ->
+        # 411.7 ms (generalized); ours 1.180M -> 1.196M steps/s on mjx, a process each
+        # (RESULTS.md, "Two minibatch steps a pass").
+        sgd_unroll=2,
     ),
     # HalfCheetah: 2048 envs, batch 512, 32 minibatches, unroll 20, 8 epochs, gamma 0.95,
     # entropy 1e-3, reward scaling 1: 512*32/2048 = 8 unrolls of 20 -> 160 steps.
