@@ -54,8 +54,11 @@
 #              process): out/sgd_<backend>.{json,log};
 #              seconds of device time a variant, where ab spends minutes
 #   profile    profile_step.py --preset brax_ant once per variant of PROFILE_SETS (split by ';',
-#              each FIELD=VALUE,... for --set, optionally '|XLA_FLAGS' after it; default
-#              "backend=mjx;backend=generalized"): out/profile_<i> (summary only, no trace)
+#              each FIELD=VALUE,... for --set, optionally 'step:', 'acting:' or 'raw:' before
+#              it for its --program and '|XLA_FLAGS' after it; default
+#              "backend=mjx;backend=generalized"; e.g. "acting:backend=generalized;
+#              raw:backend=generalized" for what the acting half adds to the physics):
+#              out/profile_<i> (summary only, no trace)
 #   xla        benchmark.py --no-brax on AB_ROWS (as ab) once per XLA_FLAGS value
 #              of AB_XLA, split by ';' ('-': none; default: none, no autotuning, no Triton
 #              GEMMs, command buffers for while loops and conditionals too): out/xla_<i>
@@ -125,9 +128,13 @@ envab_one() {  # VARIANT: space-separated VAR=VALUE ('-': none)
     [ "$1" != "-" ] && read -ra assignments <<< "$1"
     ab_bench "$2" "" env "${assignments[@]}"
 }
-profile_one() {  # VARIANT: FIELD=VALUE,... for --set, optionally '|XLA_FLAGS' after it
-    set_flags "${1%%|*}"; local flags=() rc
-    [ "$1" != "${1#*|}" ] && flags=("--xla-flags=${1#*|}")
+profile_one() {  # VARIANT: [PROGRAM:]FIELD=VALUE,... for --set, optionally '|XLA_FLAGS' after
+    local variant=$1 flags=(--program step) rc
+    if [[ $variant =~ ^(step|acting|raw): ]]; then
+        flags=(--program "${BASH_REMATCH[1]}"); variant=${variant#*:}
+    fi
+    set_flags "${variant%%|*}"
+    [ "$variant" != "${variant#*|}" ] && flags+=("--xla-flags=${variant#*|}")
     $py scripts/profile_step.py --preset brax_ant "${sets[@]}" "${flags[@]}" \
         --out "$2" > "$2.log" 2>&1; rc=$?
     rm -rf "$2/trace"; return $rc

@@ -17,6 +17,13 @@ kernels; on a CPU, XLA's thunks) it reports per iteration:
   for its HLO instruction (the optimized HLO's `metadata`), the innermost scope winning;
 - the kernels by kind (matrix products, fusions, copies) and the heaviest kernels.
 
+`--program` picks what is profiled, one call of it an "iteration" of `unroll_length * num_envs`
+steps: `step` (default) the fused update step; `acting` the acting half alone
+(`train.collect_fn`: policy, our wrappers, resets, reward scaling around the physics);
+`raw` the raw env's vmapped step with random actions, no wrappers and no learning, as
+`benchmark.py` times its raw rate, its steps under the `physics` scope. Profiles of `acting`
+and `raw` side by side show what the acting half adds to the physics, kernel by kernel.
+
 Writes `profile.json` (the summary) and keeps the raw trace under `--out`/trace for
 TensorBoard's profile plugin or Perfetto. `--xla-flags=FLAGS` runs the same with other
 `XLA_FLAGS` (e.g. `--xla-flags=--xla_gpu_enable_command_buffer=` to launch every kernel
@@ -194,21 +201,61 @@ def summarize(events: list[dict[str, Any]], names: dict[str, str], iterations: i
     }
 
 
-def profile(config: Any, iterations: int, out: Path) -> dict[str, Any]:
+PROGRAMS = ("step", "acting", "raw")
+
+
+def program(config: Any, which: str) -> tuple[Any, Any]:
+    """`(function, first input)` for `--program which`: a jitted function of one argument
+    that it donates and whose result's first item is the next call's argument."""
+    import functools
+
     import jax
 
     import ppo_jax
-    from ppo_jax import train
+    from ppo_jax import environments, train
+    from ppo_jax.networks import make_networks
 
-    step = ppo_jax.make_update_step(config, donate=True)
-    state = jax.block_until_ready(train.init(config, jax.random.PRNGKey(0)))
+    if which == "raw":
+        env = environments.make_base_env_from_config(config)
+        keys = jax.random.split(jax.random.PRNGKey(1), config.num_envs)
+        carry = (jax.jit(jax.vmap(env.reset))(keys), jax.random.PRNGKey(2))
+
+        def raw(carry):
+            state, key = carry
+            key, steps_key = jax.random.split(key)
+            with jax.named_scope("physics"):
+                state = environments.random_rollout(env, state, steps_key,
+                                                    config.unroll_length)[0]
+            return ((state, key),)
+
+        return jax.jit(raw, donate_argnums=0), carry
+    state = train.init(config, jax.random.PRNGKey(0))
+    if which == "step":
+        return ppo_jax.make_update_step(config, donate=True), state
+    env = environments.make_env_from_config(config)
+    collect = functools.partial(train.collect_fn, config=config, env=env,
+                                networks=make_networks(config, env.action_size))
+
+    def acting(state):
+        with jax.named_scope("acting"):
+            return collect(state)
+
+    return jax.jit(acting, donate_argnums=0), state
+
+
+def profile(config: Any, iterations: int, out: Path, which: str = "step") -> dict[str, Any]:
+    import jax
+
+    function, carry = program(config, which)
+    carry = jax.block_until_ready(carry)
     t = time.perf_counter()
-    compiled = step.lower(state).compile()
+    compiled = function.lower(carry).compile()
     compile_s = time.perf_counter() - t
     names = op_names(compiled.as_text())
     for _ in range(2):  # warm: the first calls may allocate and autotune
-        state, metrics = compiled(state)
-    jax.block_until_ready((state, metrics))
+        result = compiled(carry)
+        carry = result[0]
+    jax.block_until_ready(result)
     trace_dir = out / "trace"
     wall = []
     jax.profiler.start_trace(str(trace_dir))
@@ -216,8 +263,9 @@ def profile(config: Any, iterations: int, out: Path) -> dict[str, Any]:
         for i in range(iterations):
             t = time.perf_counter()
             with jax.profiler.TraceAnnotation(f"iteration {i}"):
-                state, metrics = compiled(state)
-                jax.block_until_ready((state, metrics))
+                result = compiled(carry)
+                jax.block_until_ready(result)
+            carry = result[0]
             wall.append(time.perf_counter() - t)
     finally:
         jax.profiler.stop_trace()
@@ -230,13 +278,14 @@ def profile(config: Any, iterations: int, out: Path) -> dict[str, Any]:
         raise RuntimeError(f"the trace {paths[-1]} holds no kernel events (on a GPU: is "
                            "CUPTI, the profiler's CUDA library, installed?)")
     summary = summarize(events, names, iterations, wall, source)
-    summary.update(compile_s=round(compile_s, 2), steps_per_iteration=config.batch_size,
+    summary.update(program=which, compile_s=round(compile_s, 2),
+                   steps_per_iteration=config.batch_size,
                    trace=str(Path(paths[-1]).relative_to(out)))
     return summary
 
 
 def print_summary(s: dict[str, Any]) -> None:
-    print(f"{s['device']} ({s['source']} events), {s['iterations']} iterations of "
+    print(f"{s['device']} ({s['source']} events), {s['program']}: {s['iterations']} calls of "
           f"{s['steps_per_iteration']} steps; wall ms {s['wall_ms']}")
     print(f"per iteration: {s['kernels']:.0f} kernels, span {s['span_ms']:.1f} ms, busy "
           f"{s['busy_ms']:.1f} ms, idle {s['idle_ms']:.1f} ms (kernel time summed "
@@ -256,6 +305,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     benchmark.add_preset_flags(parser)
     parser.add_argument("--iterations", type=int, default=3, help="traced iterations")
+    parser.add_argument("--program", choices=PROGRAMS, default="step",
+                        help="what to profile: the fused update step (default), the acting "
+                        "half alone, or the raw env step")
     parser.add_argument("--xla-flags", metavar="FLAGS",
                         help="XLA_FLAGS for this run (replaces the environment's); give it "
                         "as --xla-flags=FLAGS, since FLAGS start with '--'")
@@ -275,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     try:
-        summary = profile(config, args.iterations, args.out)
+        summary = profile(config, args.iterations, args.out, args.program)
     except RuntimeError as error:
         print(f"profile_step.py: {error}", file=sys.stderr)
         return 1

@@ -895,7 +895,27 @@ def test_profile_step_attributes_kernels_to_the_library_scopes(tmp_path, capsys)
     for scope in ("env_step", "policy", "loss_grad", "optimizer", "gae_inputs"):
         assert summary["by_scope"][scope]["kernels"] > 0, scope
     assert sum(v["gaps"] for v in summary["idle_gaps"].values()) >= 0
+    assert summary["program"] == "step"
     assert "per iteration:" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("program, present, absent", [
+    ("acting", ("env_step", "policy", "physics"), ("loss_grad", "optimizer", "gae_inputs")),
+    ("raw", ("physics",), ("env_step", "policy", "loss_grad")),
+])
+def test_profile_step_profiles_the_acting_half_or_the_raw_step_alone(program, present, absent,
+                                                                     tmp_path):
+    profile = _script("profile_step")
+    out = tmp_path / "profile"
+    assert profile.main(["--preset", "pendulum", "--set", "num_envs=4", "--set",
+                         "unroll_length=16", "--program", program, "--iterations", "2",
+                         "--out", str(out)]) == 0
+    summary = json.loads((out / "profile.json").read_text())
+    assert summary["program"] == program and summary["steps_per_iteration"] == 64
+    for scope in present:
+        assert summary["by_scope"][scope]["kernels"] > 0, scope
+    for scope in absent:
+        assert scope not in summary["by_scope"], scope
 
 
 def test_profile_step_busy_time_merges_overlaps_and_scopes_pick_the_innermost():
@@ -1173,3 +1193,26 @@ def test_gpu_job_set_flags_splits_at_the_commas_before_a_field():
         capture_output=True, text=True, check=True)
     assert run.stdout.splitlines() == ["--set", "policy_hidden=[32,32]", "--set",
                                        "value_dtype=bfloat16", "--set", "sgd_unroll=4"]
+
+
+@pytest.mark.parametrize("variant, expected", [
+    ("raw:backend=generalized|--xla_gpu_autotune_level=0",
+     ["--set", "backend=generalized", "--program", "raw",
+      "--xla-flags=--xla_gpu_autotune_level=0"]),
+    ("acting:backend=mjx", ["--set", "backend=mjx", "--program", "acting"]),
+    ("backend=mjx,sgd_unroll=4", ["--set", "backend=mjx", "--set", "sgd_unroll=4",
+                                  "--program", "step"]),
+])
+def test_gpu_job_profile_variant_picks_the_program(variant, expected, tmp_path):
+    """scripts/gpu_job.sh's `profile_one`: 'PROGRAM:' before a PROFILE_SETS variant gives
+    profile_step.py's --program, '|FLAGS' after it --xla-flags."""
+    script = Path(ROOT, "scripts", "gpu_job.sh").read_text()
+    functions = "\n".join(re.search(rf"^{name}\(\) \{{.*?^\}}", script, re.S | re.M).group(0)
+                          for name in ("set_flags", "profile_one"))
+    out = tmp_path / "profile_0"
+    subprocess.run(["bash", "-c", 'py="printf %s\\n"\n' + functions + '\nprofile_one "$1" "$2"',
+                    "-", variant, str(out)], check=True)
+    args = Path(f"{out}.log").read_text().splitlines()
+    assert args[:3] == ["scripts/profile_step.py", "--preset", "brax_ant"]
+    assert args[-2:] == ["--out", str(out)]
+    assert args[3:-2] == expected
