@@ -12,7 +12,8 @@ For every row (env, backend, num_envs) it measures, on the same device and in on
 2. ours: `ppo_jax.make_update_step` (compile timed ahead of time), env steps per second over
    whole iterations, and the time from the worker process's launch to its first iteration
    (with the end of each piece of the start in `ours_start_marks`: the worker's code began,
-   the step built, init done, the step lowered, compiled, its first iteration); where
+   the step built, init traced, the step's lowering began, init lowered, init compiled,
+   init done, the step lowered, compiled, its first iteration); where
    asked, the same with the preset's other reset modes, the SGD phase alone (`ppo_update`
    on a batch of the same shape) and an evaluation; with `--raw-first` the raw rate before ours too;
 3. Brax: `brax.training.agents.ppo.train` with the same env, backend, num_envs and the same
@@ -323,7 +324,7 @@ def _train_ours(row: Row, config, *, target_s: float, min_iterations: int,
     step = ppo_jax.make_update_step(config, donate=True)
     marks["step_built"] = _now()
     t = time.perf_counter()
-    state, compiling = init_while_compiling(config, jax.random.PRNGKey(0), step)
+    state, compiling = init_while_compiling(config, jax.random.PRNGKey(0), step, marks)
     jax.block_until_ready(state)
     init_s = time.perf_counter() - t
     marks["init_done"] = _now()

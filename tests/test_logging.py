@@ -125,9 +125,15 @@ def test_init_while_compiling_gives_inits_state_and_a_step_for_it(monkeypatch, s
             super().__init__(lower, *args, **kwargs)
 
     monkeypatch.setattr(runner, "BackgroundCompile", Recorded)
+    marks = {}
     state, compiling = runner.init_while_compiling(config, key,
-                                                   ppo_jax.make_update_step(config))
+                                                   ppo_jax.make_update_step(config), marks)
     assert started == (["step", "init"] if step_first else ["init", "step"])
+    # The start's pieces in the order they ran: the step lowered before or after init's.
+    order = sorted(marks, key=marks.get)
+    assert order == (["init_traced", "step_lowering_began", "init_lowered", "init_compiled"]
+                     if step_first else
+                     ["init_traced", "init_lowered", "step_lowering_began", "init_compiled"])
     expected = ppo_jax.init(config, key)
     for got, want in zip(jax.tree.leaves(state), jax.tree.leaves(expected), strict=True):
         assert got.dtype == want.dtype and got.shape == want.shape

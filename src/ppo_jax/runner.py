@@ -665,7 +665,8 @@ class BackgroundCompile:
         return self._outcome
 
 
-def init_while_compiling(config: PPOConfig, key: jax.Array, update_step: Any
+def init_while_compiling(config: PPOConfig, key: jax.Array, update_step: Any,
+                         marks: dict[str, float] | None = None
                          ) -> tuple[TrainState, BackgroundCompile]:
     """`init(config, key)`, while `update_step` compiles in a thread from the state's shapes.
     Returns the state and the step's compile, whose seconds count its lowering too.
@@ -679,20 +680,32 @@ def init_while_compiling(config: PPOConfig, key: jax.Array, update_step: Any
 
     With `config.lower_step_first` the step is lowered before init's program (both need
     only init's trace), so the step's compile begins sooner and init's lowering and compile
-    happen beside it."""
+    happen beside it.
+
+    `marks`, where given, gets the `time.time()` at the end of each piece on this thread:
+    `init_traced`, `step_lowering_began`, `init_lowered`, `init_compiled` (the step's
+    lowering ends at the returned compile's `began_at`)."""
+    def mark(name: str) -> None:
+        if marks is not None:
+            marks[name] = time.time()
+
     traced = train.init_program(config).trace(key, None)
+    mark("init_traced")
 
     def lower_step() -> BackgroundCompile:
         start = time.time()
+        mark("step_lowering_began")
         step_lowered = update_step.lower(traced.out_info)
         return BackgroundCompile(lambda: step_lowered, spent_s=time.time() - start)
 
     compiling = lower_step() if config.lower_step_first else None
     init_lowered = traced.lower()
+    mark("init_lowered")
     init_compiling = BackgroundCompile(lambda: init_lowered)
     if compiling is None:
         compiling = lower_step()
     init_compiled, _ = init_compiling.result()
+    mark("init_compiled")
     return init_compiled(key, None), compiling
 
 
