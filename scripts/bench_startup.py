@@ -15,6 +15,13 @@ Four fresh processes, one after another, so that no part finds another's caches 
   its acting half (`train.collect_fn`) and of its learning half (`train.learn_fn`), each
   compiled alone. Where `fused` takes longer than `collect` and `learn` together, fusing
   them costs compile time; where not, the first compile of a process pays the extra.
+- `overlapped`, `overlapped_step_first` (only when asked): the start as a training run makes
+  it (`runner.init_while_compiling`: init traced, lowered and compiled while the step
+  lowers and compiles in a thread), with `lower_step_first` off and on: seconds from the
+  start at the end of each piece (`init_traced`, `step_lowering_began`, `init_lowered`,
+  `step_lowered` where the step's compile began, `init_compiled`, `init`, `compile`,
+  `first_call`), in the order they ended. For whether lowering the step first brings the
+  first iteration sooner on the host at hand.
 - `halves` (only when asked: `--parts halves`): `collect` and `learn` lowered one after the
   other, then compiled at the same time in two threads; `compile_s` is the wall time until
   both are done, `compile_each_s` each one's. Where `compile_s` is well under `fused`'s,
@@ -39,16 +46,24 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])  # scripts/, for benchmark.py's h
 
 import benchmark  # noqa: E402
 
-from ppo_jax.logging import output_file  # noqa: E402
-
-PARTS = ("timeline", "fused", "collect", "learn", "halves")
+PARTS = ("timeline", "fused", "collect", "learn", "halves", "overlapped",
+         "overlapped_step_first")
 DEFAULT_PARTS = PARTS[:4]
 _MARK = "RESULT "
+
+
+def _output_file(text: str):
+    """`ppo_jax.logging.output_file`, imported only where `--out` is given: the parent's
+    flag. A child imports nothing of jax or ppo_jax before its first stamp."""
+    from ppo_jax.logging import output_file
+
+    return output_file(text)
 
 
 def child(part: str, preset: str, changes: dict) -> dict:
     """Runs one part in this (fresh) process and returns its record."""
     start = time.perf_counter()
+    wall_start = time.time()  # the clock of the runner's marks
     stamps: dict[str, float] = {}
 
     def stamp(name: str) -> None:
@@ -85,6 +100,24 @@ def child(part: str, preset: str, changes: dict) -> dict:
         jax.block_until_ready(compiled(state))
         stamp("first_call")
         return {**record, "seconds_from_start": stamps}
+    if part.startswith("overlapped"):
+        from ppo_jax.runner import init_while_compiling
+
+        config = config.replace(lower_step_first=part == "overlapped_step_first")
+        step = ppo_jax.make_update_step(config)  # as the runner builds it
+        stamp("make_update_step")
+        marks: dict[str, float] = {}
+        state, compiling = init_while_compiling(config, key, step, marks)
+        jax.block_until_ready(state)
+        stamp("init")
+        compiled, _ = compiling.result()
+        stamp("compile")
+        jax.block_until_ready(compiled(state))
+        stamp("first_call")
+        marks["step_lowered"] = compiling.began_at
+        stamps.update({name: round(at - wall_start, 3) for name, at in marks.items()})
+        return {**record, "seconds_from_start": dict(sorted(stamps.items(),
+                                                            key=lambda kv: kv[1]))}
     state = jax.block_until_ready(train.init(config, key))
     collect = functools.partial(train.collect_fn, config=config, env=env, networks=networks)
     programs = {  # each part's jitted program(s) and arguments, made before the timing
@@ -131,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"comma-separated, of {', '.join(PARTS)} (default: "
                              f"{','.join(DEFAULT_PARTS)})")
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds per part")
-    parser.add_argument("--out", type=output_file, help="JSON file; default "
+    parser.add_argument("--out", type=_output_file, help="JSON file; default "
                         "benchmarks/startup_<platform>.json")
     parser.add_argument("--child", choices=PARTS, help=argparse.SUPPRESS)
     parser.add_argument("--child-changes", help=argparse.SUPPRESS)
@@ -166,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in records:
         if "error" in r:
             print(f"{r['part']:>9}: {r['error']}")
-        elif r["part"] == "timeline":
+        elif "seconds_from_start" in r:
             print(f"{r['part']:>9}: " + ", ".join(
                 f"{k} {v:.1f}" for k, v in r["seconds_from_start"].items()) + f" ({r['device']})")
         else:

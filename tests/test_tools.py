@@ -856,11 +856,20 @@ def test_bench_startup_times_each_part_in_its_own_process(tmp_path, capsys):
     out = tmp_path / "startup.json"
     tiny = ["--preset", "pendulum", "--set", "num_envs=2", "--set", "unroll_length=8",
             "--set", "num_minibatches=2", "--set", "num_epochs=1"]
-    assert startup.main([*tiny, "--parts", "timeline,learn,halves", "--out", str(out)]) == 0
+    assert startup.main([*tiny, "--parts", "timeline,learn,halves,overlapped,"
+                         "overlapped_step_first", "--out", str(out)]) == 0
     result = json.loads(out.read_text())
     assert result["changes"] == {"num_envs": 2, "unroll_length": 8, "num_minibatches": 2,
                                  "num_epochs": 1}
-    timeline, learn, halves = result["parts"]
+    timeline, learn, halves, overlapped, step_first = result["parts"]
+    # The runner's own start: the step lowered after init's lowering, or (step first) before.
+    for record, before, after in ((overlapped, "init_lowered", "step_lowering_began"),
+                                  (step_first, "step_lowering_began", "init_lowered")):
+        marks = record["seconds_from_start"]
+        assert list(marks.values()) == sorted(marks.values())
+        assert list(marks).index(before) < list(marks).index(after), record["part"]
+        assert marks["init_traced"] < marks["step_lowered"] < marks["compile"]
+        assert marks["init_compiled"] < marks["init"] < marks["first_call"]
     # Both halves compiled side by side: the wall time is at least the longer one's.
     assert halves["lower_s"] > 0 and len(halves["compile_each_s"]) == 2
     assert max(halves["compile_each_s"]) <= halves["compile_s"] + 0.05
@@ -869,6 +878,7 @@ def test_bench_startup_times_each_part_in_its_own_process(tmp_path, capsys):
     assert list(stamps) == ["import_jax", "backend", "import_ppo_jax", "env", "make_update_step",
                             "eval_shape_init", "lower", "init", "compile", "first_call"]
     assert list(stamps.values()) == sorted(stamps.values()) and stamps["compile"] > 0
+    assert stamps["import_jax"] > 0.05  # jax is not imported before the child's first stamp
     assert learn["lower_s"] > 0 and learn["compile_s"] > 0
     assert 1 <= result["host_cpus"] <= (os.cpu_count() or 1)
     # Bad input: one line naming what is wrong, exit 2, nothing written.
