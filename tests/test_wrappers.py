@@ -345,6 +345,63 @@ def test_needed_reset_fields_restart_what_later_steps_read(reset):
             np.testing.assert_array_equal(a, b)
 
 
+def test_pruned_outputs_hold_only_what_the_kept_leaves_need():
+    def fn(x):
+        return {"kept": x + 1.0, "dropped": jnp.sin(x) * 2.0, "weak": jnp.sum(x) * 0 + 3.0}
+
+    x = jnp.arange(3.0)
+    weak = jax.eval_shape(fn, x)["weak"].weak_type
+    cut = environments.pruned_outputs(fn, (x,), lambda out: {"kept": True, "dropped": False,
+                                                              "weak": False})
+    out = jax.jit(cut)(x)
+    np.testing.assert_array_equal(out["kept"], x + 1.0)
+    np.testing.assert_array_equal(out["dropped"], np.zeros(3))  # left out: zeros
+    assert out["dropped"].dtype == jnp.float32
+    if weak:  # a weakly typed leaf is computed, so the zeros never change a type
+        assert float(out["weak"]) == 3.0
+    assert "sin" in str(jax.make_jaxpr(fn)(x))
+    assert "sin" not in str(jax.make_jaxpr(cut)(x))  # the dropped leaf's work is gone
+    assert jax.tree.structure(out) == jax.tree.structure(fn(x))
+
+
+class _CostlyStart(_Fields):
+    """`_Fields` whose reset also fills the fields no step reads, with work of their own."""
+
+    def reset(self, rng):
+        state = super().reset(rng)
+        physics = {**state.pipeline_state, "scratch": jnp.cos(state.obs[0]) * jnp.ones(3),
+                   "hidden": jnp.sinh(state.obs[1])}
+        return state.replace(pipeline_state=physics)
+
+
+@pytest.mark.parametrize("reset", ["random", "rollout", "cached"])
+def test_needed_reset_fields_leave_unread_fields_out_of_the_reset(reset):
+    """With "needed", a reset computes only what steps read: the fields no step reads are
+    zeros (and their work is not in the program), the rest is the reset's own."""
+    def wrapped(fields):
+        return environments.AutoReset(environments.EpisodeLimit(_CostlyStart(), 2), reset,
+                                      fields)
+
+    key = jax.random.key(2)
+    needed, every = wrapped("needed"), wrapped("all")
+    state, full = jax.jit(needed.reset)(key), jax.jit(every.reset)(key)
+    for name in ("pos", "vel"):
+        np.testing.assert_array_equal(state.pipeline_state[name], full.pipeline_state[name])
+    np.testing.assert_array_equal(state.obs, full.obs)
+    assert float(full.pipeline_state["hidden"]) != 0.0
+    assert float(state.pipeline_state["hidden"]) == 0.0
+    np.testing.assert_array_equal(state.pipeline_state["scratch"], np.zeros(3))
+    batched = str(jax.make_jaxpr(jax.vmap(needed.reset))(jax.random.split(key, 3)))
+    assert "sinh" not in batched and "cos" not in batched
+    assert "sinh" in str(jax.make_jaxpr(jax.vmap(every.reset))(jax.random.split(key, 3)))
+    states = jax.vmap(needed.reset)(jax.random.split(key, 3))
+    later = {"random": lambda: jax.make_jaxpr(jax.vmap(needed.step))(states, jnp.zeros((3, 1))),
+             "rollout": lambda: jax.make_jaxpr(jax.vmap(needed.refresh_starts))(states)}
+    if reset in later:  # the fresh starts drawn later are cut down the same way
+        program = str(later[reset]())
+        assert "sinh" not in program and "cos" not in program
+
+
 def test_unknown_reset_fields():
     with pytest.raises(ValueError, match="reset_fields: got 'some'; choose one of: needed"):
         environments.make_env("pendulum", reset_fields="some")

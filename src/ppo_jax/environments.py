@@ -16,7 +16,8 @@ Names: our own envs (`pendulum`, `cartpole`, ...; see `ppo_jax.envs`) and Brax's
   `info["final_obs"]` so GAE bootstraps from it, never from the reset observation. With
   `reset_fields="needed"` (the default) it restarts only the physics fields that later steps
   read (`needed_pipeline_leaves`), so the rest of `pipeline_state` keeps the ended episode's
-  values until the next step recomputes them;
+  values until the next step recomputes them, and `reset` computes only those fields (the
+  rest are zeros: for MJX Ant most of `mjx.forward` drops out of init's program);
 - `EpisodeStats`: accumulates the return and length of the running episode and reports them
   in `info` on the step where it ends.
 
@@ -34,6 +35,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 from brax.envs.base import Env, State, Wrapper
 
@@ -321,6 +323,48 @@ class EpisodeLimit(Wrapper):
                              done=jnp.maximum(terminated, truncated), info=info)
 
 
+def _dce_jaxpr() -> Callable | None:
+    """JAX's dead-code pass on jaxprs (no public equivalent), or None where it is missing."""
+    try:
+        from jax._src.interpreters.partial_eval import dce_jaxpr
+    except ImportError:
+        return None
+    return dce_jaxpr
+
+
+def pruned_outputs(fn: Callable, args: tuple, keep: Callable[[Any], Any]) -> Callable:
+    """`fn`, cut down to the outputs it is asked for: a function of `fn`'s arguments that
+    returns `fn`'s output with the leaves `keep` leaves out set to zero, and whose program
+    holds only the operations the kept leaves depend on (dead-code elimination on `fn`'s
+    jaxpr, traced once here on the shapes of `args`). Where JAX offers no dead-code pass it
+    returns `fn`.
+
+    `keep(out)` gets `fn`'s output shapes (`jax.ShapeDtypeStruct`s) and returns a tree of the
+    same structure with a bool per leaf. Weakly typed leaves are always kept, so the zeros
+    never change an output's type. Under `vmap` or `jit`, only the kept part is batched,
+    lowered and compiled: what XLA's own dead-code pass would drop after all that work."""
+    dce_jaxpr = _dce_jaxpr()
+    if dce_jaxpr is None:
+        return fn
+    shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)),
+                          args)
+    closed, out = jax.make_jaxpr(fn, return_shape=True)(*shapes)
+    if any(isinstance(c, jax.core.Tracer) for c in closed.consts):
+        return fn  # fn closes over values of a trace in progress: nothing to keep for later
+    out_leaves, out_def = jax.tree.flatten(out)
+    used = [bool(k) or x.weak_type for k, x in
+            zip(out_def.flatten_up_to(keep(out)), out_leaves, strict=True)]
+    jaxpr, _ = dce_jaxpr(closed.jaxpr, used, instantiate=True)
+    kept = jax.extend.core.jaxpr_as_fun(jax.extend.core.ClosedJaxpr(jaxpr, closed.consts))
+
+    def cut(*call_args: Any) -> Any:
+        values = iter(kept(*jax.tree.leaves(call_args)))
+        return jax.tree.unflatten(out_def, [next(values) if use else jnp.zeros(x.shape, x.dtype)
+                                            for use, x in zip(used, out_leaves, strict=True)])
+
+    return cut
+
+
 def needed_pipeline_leaves(step: Callable[[State, jax.Array], State], state: Any,
                            action: Any) -> tuple[bool, ...]:
     """Which leaves of `state.pipeline_state` (in `jax.tree.leaves` order) `step` can read.
@@ -335,10 +379,7 @@ def needed_pipeline_leaves(step: Callable[[State, jax.Array], State], state: Any
     keep its inputs, which only ever adds leaves. Every leaf is needed where JAX offers no
     dead-code pass or the step changes the pipeline state's structure.
     """
-    try:
-        from jax._src.interpreters.partial_eval import dce_jaxpr  # no public equivalent
-    except ImportError:
-        dce_jaxpr = None
+    dce_jaxpr = _dce_jaxpr()
     leaves, treedef = jax.tree.flatten(state.pipeline_state)
     if dce_jaxpr is None:
         return (True,) * len(leaves)
@@ -380,6 +421,8 @@ class AutoReset(Wrapper):
         restarted; on the step that ends an episode the others keep the ended episode's
         values, which the next step recomputes without reading (observations, rewards and
         dones are those of "all"). For MJX Ant 10 of the 104 leaves: fewer selects a step.
+        `reset` and the fresh starts compute only what they keep (`_pruned_reset`): in the
+        state `reset` returns, the leaves no step reads are zeros.
       "all": every leaf, so `pipeline_state` after a reset is the start state itself.
     The "cached" and "rollout" modes store of each start only the leaves it restarts
     (`info["first_pipeline_state"]`, a list in leaf order), so `fields` sets the layout of
@@ -398,6 +441,7 @@ class AutoReset(Wrapper):
         self.mode = mode
         self.fields = fields
         self._masks: dict[Any, tuple[bool, ...]] = {}
+        self._pruned: dict[Any, Callable[[jax.Array], State]] = {}
         # The inner step and reset under their own `jit`s: a later trace for the same
         # shapes finds the first one in JAX's cache instead of tracing again (the dead-code
         # pass reads the step's; the update step's random resets reuse init's trace of the
@@ -417,6 +461,31 @@ class AutoReset(Wrapper):
             self._masks[signature] = needed_pipeline_leaves(self._step, shapes, action)
         return self._masks[signature]
 
+    def _pruned_reset(self, key: jax.Array, parts: str) -> State:
+        """The inner `env.reset(key)` computing only `parts`, the rest zeros (never read):
+        "state", all but the pipeline leaves no step reads (with `fields="needed"`; with
+        "all", every leaf); "start", the leaves a reset restarts and the observation.
+
+        For MJX Ant a reset is a whole `mjx.forward`, most of which feeds only leaves that
+        every step recomputes: pruned, init's batched reset and the step's fresh starts are
+        that much less to batch, lower and compile (`pruned_outputs`)."""
+        if parts == "state" and self.fields == "all":
+            return self._reset(key)
+        signature = (parts, jnp.shape(key), jnp.result_type(key))
+        if signature not in self._pruned:
+            def keep(out: State) -> State:
+                mask = self._mask(out)
+                physics = jax.tree.unflatten(jax.tree.structure(out.pipeline_state), mask)
+                flags = jax.tree.map(lambda _: parts == "state", out)
+                return flags.replace(pipeline_state=physics,
+                                     obs=jax.tree.map(lambda _: True, out.obs))
+
+            pruned = pruned_outputs(self._reset, (key,), keep)
+            if pruned is self._reset:
+                return pruned(key)  # nothing to keep (no dead-code pass, or a trace's values)
+            self._pruned[signature] = pruned
+        return self._pruned[signature](key)
+
     def restart_mask(self) -> tuple[bool, ...]:
         """Which leaves of `pipeline_state` (in `jax.tree.leaves` order) a reset restarts."""
         return self._mask(jax.eval_shape(self.env.reset, jax.random.PRNGKey(0)))
@@ -430,7 +499,7 @@ class AutoReset(Wrapper):
 
     def reset(self, rng: jax.Array) -> State:
         key, reset_key = jax.random.split(rng)
-        state = self._reset(key)
+        state = self._pruned_reset(key, "state")
         info = {**state.info, "final_obs": state.obs}
         if self.mode != "cached":
             info["reset_key"] = reset_key
@@ -444,7 +513,7 @@ class AutoReset(Wrapper):
         if self.mode != "rollout":
             return state
         next_key, key = jax.random.split(state.info["reset_key"])
-        fresh = self._reset(key)
+        fresh = self._pruned_reset(key, "start")
         return state.replace(info={**state.info, "reset_key": next_key,
                                    "first_pipeline_state": self._restarted(fresh),
                                    "first_obs": fresh.obs})
@@ -456,7 +525,7 @@ class AutoReset(Wrapper):
         stepped = self._step(inner, action)
         if self.mode == "random":
             next_key, key = jax.random.split(own["reset_key"])
-            fresh = self._reset(key)
+            fresh = self._pruned_reset(key, "start")
             starts, start_obs = self._restarted(fresh), fresh.obs
             own["reset_key"] = next_key
         else:
