@@ -347,18 +347,18 @@ def test_needed_reset_fields_restart_what_later_steps_read(reset):
 
 def test_pruned_outputs_hold_only_what_the_kept_leaves_need():
     def fn(x):
-        return {"kept": x + 1.0, "dropped": jnp.sin(x) * 2.0, "weak": jnp.sum(x) * 0 + 3.0}
+        return {"kept": x + 1.0, "dropped": jnp.sin(x) * 2.0, "weak": jnp.asarray(3.0)}
 
     x = jnp.arange(3.0)
-    weak = jax.eval_shape(fn, x)["weak"].weak_type
+    assert jax.eval_shape(fn, x)["weak"].weak_type
     cut = environments.pruned_outputs(fn, (x,), lambda out: {"kept": True, "dropped": False,
                                                               "weak": False})
     out = jax.jit(cut)(x)
     np.testing.assert_array_equal(out["kept"], x + 1.0)
     np.testing.assert_array_equal(out["dropped"], np.zeros(3))  # left out: zeros
     assert out["dropped"].dtype == jnp.float32
-    if weak:  # a weakly typed leaf is computed, so the zeros never change a type
-        assert float(out["weak"]) == 3.0
+    # a weakly typed leaf is computed though not asked for, so the zeros never change a type
+    assert float(out["weak"]) == 3.0
     assert "sin" in str(jax.make_jaxpr(fn)(x))
     assert "sin" not in str(jax.make_jaxpr(cut)(x))  # the dropped leaf's work is gone
     assert jax.tree.structure(out) == jax.tree.structure(fn(x))
