@@ -21,7 +21,8 @@
 #   solver     bench_solver_loop.py (SOLVER_ARGS)
 #   brax       brax_learning.py (BRAX_ARGS, default "--env ant --backend generalized"): Brax's own
 #              PPO to an eval return of 6,000, for a learning check's time beside it:
-#              out/brax_learning.json, out/brax.log
+#              out/brax_learning.json, out/brax.log; BRAX_XLA_FLAGS: that process's XLA_FLAGS
+#              (e.g. the command-buffer schedule ours ran under; default the job's XLA_FLAGS)
 #   envab      benchmark.py --no-brax on AB_ROWS with AB_ARGS (as ab) once per variant of AB_ENV:
 #              variants split by ';', each a space-separated list of VAR=VALUE set in that
 #              process's environment ('-': none; default: none, no preallocation, the platform
@@ -59,6 +60,9 @@
 #              "backend=mjx;backend=generalized"; e.g. "acting:backend=generalized;
 #              raw:backend=generalized" for what the acting half adds to the physics):
 #              out/profile_<i> (summary only, no trace)
+#   compile    profile_compile.py --preset brax_ant once per variant of COMPILE_SETS (as
+#              PROFILE_SETS; default "backend=generalized;backend=mjx"): where the step's
+#              compile goes, by XLA's compile phases: out/compile_<i>
 #   xla        benchmark.py --no-brax on AB_ROWS (as ab) once per XLA_FLAGS value
 #              of AB_XLA, split by ';' ('-': none; default: none, no autotuning, no Triton
 #              GEMMs, command buffers for while loops and conditionals too): out/xla_<i>
@@ -128,16 +132,23 @@ envab_one() {  # VARIANT: space-separated VAR=VALUE ('-': none)
     [ "$1" != "-" ] && read -ra assignments <<< "$1"
     ab_bench "$2" "" env "${assignments[@]}"
 }
-profile_one() {  # VARIANT: [PROGRAM:]FIELD=VALUE,... for --set, optionally '|XLA_FLAGS' after
-    local variant=$1 flags=(--program step) rc
+preset_script() {  # `preset_script SCRIPT VARIANT OUT`: scripts/SCRIPT.py --preset brax_ant with
+    # VARIANT's FIELD=VALUE,... for --set, 'step:', 'acting:' or 'raw:' before it for its
+    # --program and '|XLA_FLAGS' after it
+    local variant=$2 flags=(--program step)
     if [[ $variant =~ ^(step|acting|raw): ]]; then
         flags=(--program "${BASH_REMATCH[1]}"); variant=${variant#*:}
     fi
     set_flags "${variant%%|*}"
     [ "$variant" != "${variant#*|}" ] && flags+=("--xla-flags=${variant#*|}")
-    $py scripts/profile_step.py --preset brax_ant "${sets[@]}" "${flags[@]}" \
-        --out "$2" > "$2.log" 2>&1; rc=$?
+    $py "scripts/$1.py" --preset brax_ant "${sets[@]}" "${flags[@]}" --out "$3" > "$3.log" 2>&1
+}
+profile_one() {  # VARIANT as preset_script's; the trace is not kept
+    local rc; preset_script profile_step "$1" "$2"; rc=$?
     rm -rf "$2/trace"; return $rc
+}
+compile_one() {  # VARIANT as preset_script's
+    preset_script profile_compile "$1" "$2"
 }
 placement_one() {  # VARIANT: bench_placement.py's arguments
     local pargs; read -ra pargs <<< "$1"
@@ -187,6 +198,7 @@ mujoco.__version__)" >> out/job.log 2>&1
                     --variants "${SGD_VARIANTS:-base;policy_dtype=bfloat16;sgd_unroll=4;policy_dtype=bfloat16,sgd_unroll=4}" \
                     ${SGD_ARGS:-} --out "out/sgd_$backend.json" > "out/sgd_$backend.log" 2>&1
             done ;;
+        compile) each_variant compile "${COMPILE_SETS:-backend=generalized;backend=mjx}" compile_one ;;
         profile) each_variant profile "${PROFILE_SETS:-backend=mjx;backend=generalized}" profile_one ;;
         xla) each_variant xla "${AB_XLA:--;--xla_gpu_autotune_level=0;--xla_gpu_enable_triton_gemm=false;--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL}" xla_one ;;
         envab) each_variant envab "${AB_ENV:--;XLA_PYTHON_CLIENT_PREALLOCATE=false;XLA_PYTHON_CLIENT_ALLOCATOR=platform}" envab_one ;;
@@ -197,7 +209,8 @@ mujoco.__version__)" >> out/job.log 2>&1
                     ${STARTUP_PARTS:+--parts "$STARTUP_PARTS"} \
                     --out "out/startup_$backend.json" > "out/startup_$backend.log" 2>&1
             done ;;
-        brax) $py scripts/brax_learning.py ${BRAX_ARGS:---env ant --backend generalized} \
+        brax) XLA_FLAGS="${BRAX_XLA_FLAGS-${XLA_FLAGS:-}}" \
+                $py scripts/brax_learning.py ${BRAX_ARGS:---env ant --backend generalized} \
                 --out out/brax_learning.json > out/brax.log 2>&1 ;;
         solver) $py scripts/bench_solver_loop.py --out out/solver_loop.json ${SOLVER_ARGS:-} \
                 > out/solver.log 2>&1 ;;
@@ -218,8 +231,8 @@ start)
     echo "# $(date -u +%F) JOBS='${JOBS:-t1}' T1_TASKS='${T1_TASKS:-}' BENCH_ROWS='${BENCH_ROWS:-}'" \
         > out/job.log
     export JOBS T1_TASKS T1_ARGS BENCH_ROWS BENCH_BUDGET BENCH_ARGS SOLVER_ARGS AB_SETS AB_XLA \
-        AB_ROWS AB_ARGS AB_AUTOTUNE AB_ENV PROFILE_SETS STARTUP_PARTS \
-        PLACEMENT_ARGS TRAIN_ARGS SGD_PRESET SGD_BACKENDS SGD_VARIANTS SGD_ARGS
+        AB_ROWS AB_ARGS AB_AUTOTUNE AB_ENV PROFILE_SETS COMPILE_SETS STARTUP_PARTS \
+        PLACEMENT_ARGS TRAIN_ARGS BRAX_ARGS BRAX_XLA_FLAGS SGD_PRESET SGD_BACKENDS SGD_VARIANTS SGD_ARGS
     setsid nohup bash "$WORK/scripts/gpu_job.sh" run 0 < /dev/null > out/driver.log 2>&1 &
     wait_job; pack ;;
 poll) wait_job; pack ;;

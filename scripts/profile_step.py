@@ -305,16 +305,33 @@ def print_summary(s: dict[str, Any]) -> None:
               f"{row['scope']:<12} {row['kernel'][:70]}")
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    benchmark.add_preset_flags(parser)
-    parser.add_argument("--iterations", type=int, default=3, help="traced iterations")
+def add_program_flags(parser: argparse.ArgumentParser, verb: str) -> None:
+    """`--program` (one of `PROGRAMS`) and `--xla-flags`, for a tool that `verb`s a program."""
     parser.add_argument("--program", choices=PROGRAMS, default="step",
-                        help="what to profile: the fused update step (default), the acting "
+                        help=f"what to {verb}: the fused update step (default), the acting "
                         "half alone, or the raw env step")
     parser.add_argument("--xla-flags", metavar="FLAGS",
                         help="XLA_FLAGS for this run (replaces the environment's); give it "
                         "as --xla-flags=FLAGS, since FLAGS start with '--'")
+
+
+def program_config(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
+    """`benchmark.preset_config(args)`, with `--xla-flags` put into the environment first
+    (before JAX starts its backend, which reads them once).
+
+    Raises:
+      ValueError, TypeError: naming the bad `--set` item, field value or env.
+    """
+    if args.xla_flags is not None:
+        os.environ["XLA_FLAGS"] = args.xla_flags
+    return benchmark.preset_config(args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    benchmark.add_preset_flags(parser)
+    parser.add_argument("--iterations", type=int, default=3, help="traced iterations")
+    add_program_flags(parser, "profile")
     parser.add_argument("--out", type=output_folder, default="out/profile",
                         help="folder for profile.json and the trace")
     args = parser.parse_args(argv)
@@ -322,10 +339,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"profile_step.py: --iterations must be at least 1, got {args.iterations}",
               file=sys.stderr)
         return 2
-    if args.xla_flags is not None:
-        os.environ["XLA_FLAGS"] = args.xla_flags  # before jax starts its backend
     try:
-        config, changes = benchmark.preset_config(args)
+        config, changes = program_config(args)
     except (ValueError, TypeError) as error:
         print(f"profile_step.py: {error}", file=sys.stderr)
         return 2

@@ -164,3 +164,14 @@ def test_model_arrays_not_copied_builds_the_same_system_without_copy_programs(na
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         elif isinstance(a, np.ndarray):
             np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("name", ["brax/ant", "brax/inverted_pendulum", "brax/swimmer"])
+def test_the_config_s_default_backend_is_the_one_the_env_is_built_on(name):
+    """A preset's per-backend fields for a run that names no backend follow the backend the
+    env is then built on: Brax's default for its envs, ours for the swimmer we provide."""
+    from ppo_jax.config import _backend_of
+
+    assert _backend_of({"env": name}) == environments.make_base_env(name).backend
+    assert _backend_of({"env": name + "?backend=mjx"}) == "mjx"
+    assert _backend_of({"env": "pendulum"}) is None

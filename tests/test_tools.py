@@ -984,6 +984,58 @@ def test_profile_step_bad_flags_exit_2_naming_them(argv, message, tmp_path, caps
     assert message in capsys.readouterr().err
 
 
+def test_profile_compile_reports_xla_s_compile_phases(tmp_path, capsys):
+    profile = _script("profile_compile")
+    out = tmp_path / "compile"
+    assert profile.main(["--preset", "pendulum", "--set", "num_envs=4", "--set",
+                         "unroll_length=8", "--program", "raw", "--top", "500",
+                         "--out", str(out)]) == 0
+    summary = json.loads((out / "compile_profile.json").read_text())
+    assert DEVICE_FACTS <= summary.keys()
+    assert summary["program"] == "raw" and summary["compile_s"] > 0
+    assert not (out / "trace").exists() and "trace" not in summary
+    names = {p["name"] for p in summary["phases"]}
+    assert "CpuCompiler::RunBackend" in names, sorted(names)[:20]  # XLA's own phase marks
+    assert "python" not in summary["threads"]
+    # Self times are the threads' busy time split by phase, and a pool works no longer
+    # than its span on each of its threads.
+    busy = sum(p["busy_ms"] for p in summary["threads"].values())
+    assert summary["self_ms_all_phases"] == pytest.approx(busy, rel=0.01, abs=1.0)
+    for pool in summary["threads"].values():
+        assert pool["busy_ms"] <= pool["span_ms"] * pool["threads"] + 0.5
+    assert "phases by self time" in capsys.readouterr().out
+
+
+def test_profile_compile_self_time_and_busy_time_of_nested_events():
+    profile = _script("profile_compile")
+    # A(0-10) holds B(1-4), which holds C(2-3); D(5-7) is A's too; E(20-22) stands alone.
+    events = [("A", 0, 10), ("B", 1, 3), ("C", 2, 1), ("D", 5, 2), ("E", 20, 2)]
+    own = {name: s for name, _, s in profile.self_times(events)}
+    assert own == {"A": 5, "B": 2, "C": 1, "D": 2, "E": 2}
+    assert profile.busy_ns(events) == 12 and profile.busy_ns([]) == 0
+    assert profile.pool_of("tf_xla-cpu-codegen/-5429732578595025616") == "tf_xla-cpu-codegen"
+    assert profile.pool_of("tf_pjrt_compile_thread_pool/42") == "tf_pjrt_compile_thread_pool"
+    assert profile.pool_of("python3") == "python3"
+    ms = 1_000_000  # ns
+    in_ms = [(name, start * ms, duration * ms) for name, start, duration in events]
+    summary = profile.summarize([("pool/1", in_ms), ("pool/2", [("A", 0, 4 * ms)]),
+                                 ("python", [("frame", 0, 100 * ms)])], top=1)
+    assert summary["threads"] == {"pool": {"threads": 2, "events": 6, "busy_ms": 16.0,
+                                           "span_ms": 22.0}}
+    assert summary["phases"] == [{"name": "A", "count": 2, "total_ms": 14.0, "self_ms": 9.0}]
+    assert summary["self_ms_all_phases"] == 16.0
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--top", "0"], "--top must be at least 1"),
+    (["--set", "no_such_field=1"], "no field 'no_such_field'"),
+])
+def test_profile_compile_bad_flags_exit_2_naming_them(argv, message, tmp_path, capsys):
+    profile = _script("profile_compile")
+    assert profile.main(argv + ["--out", str(tmp_path)]) == 2
+    assert message in capsys.readouterr().err
+
+
 def test_bench_placement_times_the_raw_step_in_each_part_and_refuses_bad_input(tmp_path,
                                                                                capsys):
     placement = _script("bench_placement")
@@ -1240,16 +1292,20 @@ def test_gpu_job_set_flags_splits_at_the_commas_before_a_field():
     ("backend=mjx,sgd_unroll=4", ["--set", "backend=mjx", "--set", "sgd_unroll=4",
                                   "--program", "step"]),
 ])
-def test_gpu_job_profile_variant_picks_the_program(variant, expected, tmp_path):
-    """scripts/gpu_job.sh's `profile_one`: 'PROGRAM:' before a PROFILE_SETS variant gives
-    profile_step.py's --program, '|FLAGS' after it --xla-flags."""
+@pytest.mark.parametrize("job, script_name", [("profile", "profile_step"),
+                                              ("compile", "profile_compile")])
+def test_gpu_job_profile_variant_picks_the_program(variant, expected, job, script_name,
+                                                   tmp_path):
+    """scripts/gpu_job.sh's `profile_one` and `compile_one`: 'PROGRAM:' before a
+    PROFILE_SETS (COMPILE_SETS) variant gives the script's --program, '|FLAGS' after it
+    --xla-flags."""
     script = Path(ROOT, "scripts", "gpu_job.sh").read_text()
     functions = "\n".join(re.search(rf"^{name}\(\) \{{.*?^\}}", script, re.S | re.M).group(0)
-                          for name in ("set_flags", "profile_one"))
-    out = tmp_path / "profile_0"
-    subprocess.run(["bash", "-c", 'py="printf %s\\n"\n' + functions + '\nprofile_one "$1" "$2"',
+                          for name in ("set_flags", "preset_script", f"{job}_one"))
+    out = tmp_path / f"{job}_0"
+    subprocess.run(["bash", "-c", 'py="printf %s\\n"\n' + functions + f'\n{job}_one "$1" "$2"',
                     "-", variant, str(out)], check=True)
     args = Path(f"{out}.log").read_text().splitlines()
-    assert args[:3] == ["scripts/profile_step.py", "--preset", "brax_ant"]
+    assert args[:3] == [f"scripts/{script_name}.py", "--preset", "brax_ant"]
     assert args[-2:] == ["--out", str(out)]
     assert args[3:-2] == expected

@@ -420,6 +420,12 @@ def test_a_preset_takes_its_backend_s_fields_under_the_caller_s():
     schedules = {backend: ppo_jax.make_config("brax_ant", backend=backend)
                  .command_buffer_scheduling for backend in ("generalized", "mjx")}
     assert schedules == {"generalized": "CONCURRENT", "mjx": "default"}, schedules
+    schedules = {backend: ppo_jax.make_config("brax_halfcheetah", backend=backend)
+                 .command_buffer_scheduling for backend in ("generalized", "mjx")}
+    assert schedules == {"generalized": "CONCURRENT", "mjx": "default"}, schedules
+    # A run that names no backend gets its env's default one's fields (Brax's: generalized).
+    assert ppo_jax.make_config("brax_ant").command_buffer_scheduling == "CONCURRENT"
+    assert ppo_jax.make_config("brax_halfcheetah").command_buffer_scheduling == "CONCURRENT"
     parse = cli.build_parser().parse_args
     for argv, reset in ((["--backend", "mjx"], "random"), (["--env", "brax/ant?backend=mjx"],
                         "random"), (["--backend", "mjx", "--reset", "rollout"], "rollout")):

@@ -42,6 +42,11 @@ RECOMPUTE_BOOTSTRAPS = ("cuts", "every_step")
 COMMAND_BUFFER_SCHEDULINGS = ("default", "LHS", "CONCURRENT", "SERIALIZE")
 
 
+# The backend a `brax/<name>` env is built on when none is named: Brax's own default for its
+# envs ('brax/*'), and ours for the env ppo-jax provides in place of Brax's (envs/swimmer.py).
+BRAX_DEFAULT_BACKENDS = {"brax/*": "generalized", "brax/swimmer": "mjx"}
+
+
 def _field(default: Any, help: str, **kwargs: Any) -> Any:
     return dataclasses.field(default=default, metadata={"help": help, **kwargs})
 
@@ -582,7 +587,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 # A preset's fields that depend on the run's physics backend: {preset: {backend: fields}},
-# over the preset's own fields and under any field the caller sets.
+# over the preset's own fields and under any field the caller sets. A run that names no
+# backend gets the fields of its env's default one (BRAX_DEFAULT_BACKENDS).
 PRESET_BACKEND_FIELDS: dict[str, dict[str, dict[str, Any]]] = {
     # mjx Ant trains faster with a fresh start every episode than with Brax's cached starts,
     # and learns as well: in a fresh process of its own each, on H100s on two days, random at
@@ -597,16 +603,24 @@ PRESET_BACKEND_FIELDS: dict[str, dict[str, dict[str, Any]]] = {
     # so mjx keeps XLA's own (benchmarks/RESULTS.md, "XLA's command-buffer schedule").
     "brax_ant": {"mjx": dict(reset="random"),
                  "generalized": dict(command_buffer_scheduling="CONCURRENT")},
+    # The same on generalized HalfCheetah: 431,521 -> 500,363 steps/s, the raw step 573,648
+    # -> 619,052 under the same schedule (H200, 2026-12-25, a process each); mjx
+    # HalfCheetah under CONCURRENT is not measured, so it keeps XLA's own.
+    "brax_halfcheetah": {"generalized": dict(command_buffer_scheduling="CONCURRENT")},
 }
 
 
 def _backend_of(values: dict[str, Any]) -> str | None:
     """The backend a run of these fields uses: its `backend`, else its env name's
-    `?backend=` option, else None (Brax's default)."""
+    `?backend=` option, else the env's own default (`BRAX_DEFAULT_BACKENDS`); None for an
+    env without backends."""
     if values.get("backend") is not None:
         return values["backend"]
-    query = urllib.parse.parse_qs(str(values.get("env", "")).partition("?")[2])
-    return query.get("backend", [None])[-1]
+    base, _, query = str(values.get("env", "")).partition("?")
+    named = urllib.parse.parse_qs(query).get("backend", [None])[-1]
+    if named is not None or not base.startswith("brax/"):
+        return named
+    return BRAX_DEFAULT_BACKENDS.get(base, BRAX_DEFAULT_BACKENDS["brax/*"])
 
 
 def preset_fields(preset: str, **overrides: Any) -> dict[str, Any]:

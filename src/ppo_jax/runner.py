@@ -335,12 +335,7 @@ def _run(config: PPOConfig, out_dir: str, checkpointer: checkpoint_lib.Checkpoin
          eval_delay: int) -> RunResult:
     """The body of `train_and_log`, once the folder and the checkpointer are in place;
     `eval_delay`: iterations from an inline evaluation's snapshot to its result."""
-    if debug_nans:  # XLA's options on the outer jit: a nested one may not have them
-        update_step = jax.jit(_without_nan_metrics(make_update_step(
-            config.replace(command_buffer_scheduling="default"))),
-            compiler_options=train.compiler_options(config))
-    else:
-        update_step = make_update_step(config)
+    update_step = make_update_step(config, wrap=_without_nan_metrics if debug_nans else None)
     init_key = jax.random.PRNGKey(config.seed)
     early_compile = None
     if resume:  # the fresh state is the target of the restore: the layout over devices

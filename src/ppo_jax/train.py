@@ -500,8 +500,8 @@ def _episode_metrics(sums: EpisodeSums) -> dict[str, jax.Array]:
     }
 
 
-def make_update_step(config: PPOConfig, *, mesh: Mesh | None = None, donate: bool = False
-                     ) -> Any:
+def make_update_step(config: PPOConfig, *, mesh: Mesh | None = None, donate: bool = False,
+                     wrap: Any = None) -> Any:
     """The compiled PPO iteration: `state -> (state, metrics)`, scalar metrics.
 
     The env and networks are built once here; the returned function is jitted and, for a
@@ -517,6 +517,8 @@ def make_update_step(config: PPOConfig, *, mesh: Mesh | None = None, donate: boo
         with the same config (it is laid out for the mesh).
       donate: reuse the input state's buffers for the output (faster on accelerators;
         the old state is invalid afterwards).
+      wrap: a function of the unjitted step that returns the function to jit in its place
+        (e.g. one that drops metrics), compiled with the step's options and layout.
     """
     env = _env(config)
     networks = make_networks(config, env.action_size)
@@ -524,6 +526,8 @@ def make_update_step(config: PPOConfig, *, mesh: Mesh | None = None, donate: boo
     evaluate.check_inline(config, env, mesh)
     step = functools.partial(update_step_fn, config=config, env=env, networks=networks,
                              mesh=mesh)
+    if wrap is not None:
+        step = wrap(step)
     options = {"donate_argnums": (0,) if donate else (),
                "compiler_options": compiler_options(config)}
     if mesh is None:
