@@ -16,8 +16,10 @@ wall time goes. The report (`compile_profile.json` under `--out`):
   threads) and the wall span from their first event to their last, so `busy_ms / span_ms`
   says how many of the pool's threads worked at once;
 - `phases`: per event name, its count and total and self time (its own time less that of
-  the events nested in it on the same thread), heaviest self time first. Self times add up
-  to the threads' busy time, so they say where the work is, whatever the nesting.
+  the events nested in it on the same thread), heaviest self time first, and when its first
+  event began and its last ended (`first_ms`, `last_ms`, from the trace's first host event,
+  the compile call's own frame): self times add up to the threads' busy time, so they say
+  where the work is, whatever the nesting, and the two marks which phases overlap.
 
 Python's own frames (the profiler's `python` line) are left out: they nest around the
 compile call and would count its whole time once more. The trace is removed unless
@@ -93,7 +95,10 @@ def summarize(lines: list[tuple[str, list[tuple[str, int, int]]]], top: int) -> 
     `(line name, [(event name, start ns, duration ns)])`."""
     pools: dict[str, dict[str, Any]] = defaultdict(
         lambda: {"threads": 0, "events": 0, "busy_ms": 0.0, "first": None, "last": None})
-    phases: dict[str, list[float]] = defaultdict(lambda: [0, 0.0, 0.0])  # count, total, self
+    # count, total ms, self ms, first start, last end (ns)
+    phases: dict[str, list[Any]] = defaultdict(lambda: [0, 0.0, 0.0, None, None])
+    starts = [e[1] for _, events in lines for e in events]
+    origin = min(starts) if starts else 0
     for line_name, events in lines:
         if not events or line_name in _SKIPPED_LINES:
             continue
@@ -105,11 +110,14 @@ def summarize(lines: list[tuple[str, list[tuple[str, int, int]]]], top: int) -> 
         last = max(e[1] + e[2] for e in events)
         pool["first"] = first if pool["first"] is None else min(pool["first"], first)
         pool["last"] = last if pool["last"] is None else max(pool["last"], last)
-        for name, duration, own in self_times(events):
+        for (name, duration, own), (_, start, _) in zip(
+                self_times(events), sorted(events, key=lambda e: (e[1], -e[2])), strict=True):
             phase = phases[name]
             phase[0] += 1
             phase[1] += duration / 1e6
             phase[2] += own / 1e6
+            phase[3] = start if phase[3] is None else min(phase[3], start)
+            phase[4] = start + duration if phase[4] is None else max(phase[4], start + duration)
     threads = {name: {"threads": p["threads"], "events": p["events"],
                       "busy_ms": round(p["busy_ms"], 1),
                       "span_ms": round((p["last"] - p["first"]) / 1e6, 1)}
@@ -117,7 +125,9 @@ def summarize(lines: list[tuple[str, list[tuple[str, int, int]]]], top: int) -> 
     heaviest = sorted(phases.items(), key=lambda kv: -kv[1][2])[:top]
     return {"threads": threads,
             "phases": [{"name": name, "count": int(count), "total_ms": round(total, 1),
-                        "self_ms": round(own, 1)} for name, (count, total, own) in heaviest],
+                        "self_ms": round(own, 1), "first_ms": round((first - origin) / 1e6, 1),
+                        "last_ms": round((last - origin) / 1e6, 1)}
+                       for name, (count, total, own, first, last) in heaviest],
             "self_ms_all_phases": round(sum(v[2] for v in phases.values()), 1)}
 
 
@@ -169,9 +179,10 @@ def print_summary(s: dict[str, Any]) -> None:
     print("thread pools (threads, busy ms, span ms):")
     for name, p in s["threads"].items():
         print(f"  {p['threads']:4d} {p['busy_ms']:10.1f} {p['span_ms']:10.1f}  {name}")
-    print("phases by self time (self ms, total ms, count):")
+    print("phases by self time (self ms, total ms, count, first began - last ended ms):")
     for p in s["phases"]:
-        print(f"  {p['self_ms']:10.1f} {p['total_ms']:10.1f} {p['count']:7d}  {p['name'][:90]}")
+        print(f"  {p['self_ms']:10.1f} {p['total_ms']:10.1f} {p['count']:7d} "
+              f"{p['first_ms']:9.1f} - {p['last_ms']:9.1f}  {p['name'][:80]}")
 
 
 def main(argv: list[str] | None = None) -> int:

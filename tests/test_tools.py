@@ -1003,6 +1003,8 @@ def test_profile_compile_reports_xla_s_compile_phases(tmp_path, capsys):
     assert summary["self_ms_all_phases"] == pytest.approx(busy, rel=0.01, abs=1.0)
     for pool in summary["threads"].values():
         assert pool["busy_ms"] <= pool["span_ms"] * pool["threads"] + 0.5
+    backend = next(p for p in summary["phases"] if p["name"] == "CpuCompiler::RunBackend")
+    assert 0 <= backend["first_ms"] < backend["last_ms"] <= summary["compile_s"] * 1e3 + 50
     assert "phases by self time" in capsys.readouterr().out
 
 
@@ -1022,7 +1024,8 @@ def test_profile_compile_self_time_and_busy_time_of_nested_events():
                                  ("python", [("frame", 0, 100 * ms)])], top=1)
     assert summary["threads"] == {"pool": {"threads": 2, "events": 6, "busy_ms": 16.0,
                                            "span_ms": 22.0}}
-    assert summary["phases"] == [{"name": "A", "count": 2, "total_ms": 14.0, "self_ms": 9.0}]
+    assert summary["phases"] == [{"name": "A", "count": 2, "total_ms": 14.0, "self_ms": 9.0,
+                                  "first_ms": 0.0, "last_ms": 10.0}]
     assert summary["self_ms_all_phases"] == 16.0
 
 
