@@ -63,7 +63,7 @@ def _recorded_run(tmp_path, monkeypatch, max_iterations=None, **fields
             saving.pop()
 
     monkeypatch.setattr(runner, "make_update_step",
-                        lambda config: _RecordedStep(make_update_step(config), events))
+                        lambda config, **kw: _RecordedStep(make_update_step(config, **kw), events))
     monkeypatch.setattr(jax, "device_get", recorded_get)
     monkeypatch.setattr(Checkpointer, "save", recorded_save)
     config = ppo_jax.make_config(env="pendulum", num_envs=2, unroll_length=8,
