@@ -1361,7 +1361,11 @@ def main(argv: list[str] | None = None) -> int:
         try:
             changes = parse_changes(args.changes)
             for r in rows:
-                _ours_config(r, **changes)
+                if (repeat := _ours_config(r, **changes).action_repeat) != 1:
+                    raise ValueError(
+                        f"action_repeat={repeat}: the table compares "
+                        "steps per second, ours in transitions and Brax's and the raw "
+                        "step's in env steps, so its rows hold each action for one step")
         except ValueError as error:
             parser.error(f"--set: {error}")
         rows = [dataclasses.replace(r, config_changes=changes) for r in rows]

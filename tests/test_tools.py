@@ -533,7 +533,8 @@ def test_benchmark_set_changes_the_preset_in_a_row_of_its_own(tmp_path, monkeypa
     assert benchmark._ours_config(row) == config
     for bad, message in ((["--set", "gae_unrol=5"], "PPOConfig has no field 'gae_unrol'"),
                          (["--set", "gae_unroll"], "expected FIELD=VALUE, got 'gae_unroll'"),
-                         (["--set", "gae_unroll=0"], "gae_unroll")):
+                         (["--set", "gae_unroll=0"], "gae_unroll"),
+                         (["--set", "action_repeat=4"], "action_repeat=4: the table compares")):
         with pytest.raises(SystemExit) as exit_info:
             benchmark.main(["--rows", "ant/mjx", *bad])
         assert exit_info.value.code == 2
