@@ -30,7 +30,6 @@ compile parallelism), written with '=' since FLAGS start with '--'.
 from __future__ import annotations
 
 import argparse
-import glob
 import os
 import re
 import shutil
@@ -56,10 +55,11 @@ def pool_of(line_name: str) -> str:
     return _THREAD_ID.sub("", line_name) or line_name
 
 
-def self_times(events: list[tuple[str, int, int]]) -> list[tuple[str, int, int]]:
-    """`[(name, duration, self)]` of one thread's `(name, start, duration)` events (ns): self
-    is the duration less the durations of the events directly nested in it. Events that
-    overlap without nesting (they should not on one thread) are cut at their parent's end."""
+def self_times(events: list[tuple[str, int, int]]) -> list[tuple[str, int, int, int]]:
+    """`[(name, start, duration, self)]` of one thread's `(name, start, duration)` events
+    (ns), in order of start: self is the duration less the durations of the events directly
+    nested in it. Events that overlap without nesting (they should not on one thread) are
+    cut at their parent's end."""
     ordered = sorted(events, key=lambda e: (e[1], -e[2]))
     out: list[list[Any]] = []
     stack: list[tuple[int, int]] = []  # (index into out, end)
@@ -70,10 +70,10 @@ def self_times(events: list[tuple[str, int, int]]) -> list[tuple[str, int, int]]
         if stack:
             parent, parent_end = stack[-1]
             end = min(end, parent_end)
-            out[parent][2] -= end - start
-        out.append([name, duration, end - start])
+            out[parent][3] -= end - start
+        out.append([name, start, duration, end - start])
         stack.append((len(out) - 1, end))
-    return [(name, duration, max(own, 0)) for name, duration, own in out]
+    return [(name, start, duration, max(own, 0)) for name, start, duration, own in out]
 
 
 def busy_ns(events: list[tuple[str, int, int]]) -> int:
@@ -110,8 +110,7 @@ def summarize(lines: list[tuple[str, list[tuple[str, int, int]]]], top: int) -> 
         last = max(e[1] + e[2] for e in events)
         pool["first"] = first if pool["first"] is None else min(pool["first"], first)
         pool["last"] = last if pool["last"] is None else max(pool["last"], last)
-        for (name, duration, own), (_, start, _) in zip(
-                self_times(events), sorted(events, key=lambda e: (e[1], -e[2])), strict=True):
+        for name, start, duration, own in self_times(events):
             phase = phases[name]
             phase[0] += 1
             phase[1] += duration / 1e6
@@ -144,32 +143,25 @@ def host_lines(xspace_path: str) -> list[tuple[str, list[tuple[str, int, int]]]]
 def profile_compile(config: Any, out: Path, which: str, top: int) -> dict[str, Any]:
     import jax
 
-    from ppo_jax import train
-
     function, carry = profile_step.program(config, which)
     carry = jax.block_until_ready(carry)
     t = time.perf_counter()
     lowered = function.lower(carry)
     lower_s = time.perf_counter() - t
-    # The raw and acting programs under the step's XLA options, as profile_step.py runs them
-    options = None if which == "step" else train.compiler_options(config) or None
     trace_dir = out / "trace"
     jax.profiler.start_trace(str(trace_dir))
     try:
         t = time.perf_counter()
-        lowered.compile(options)
+        lowered.compile()
         compile_s = time.perf_counter() - t
     finally:
         jax.profiler.stop_trace()
-    paths = sorted(glob.glob(str(trace_dir / "**" / "*.xplane.pb"), recursive=True),
-                   key=os.path.getmtime)
-    if not paths:
-        raise RuntimeError(f"the profiler wrote no trace under {trace_dir}")
-    summary = summarize(host_lines(paths[-1]), top)
+    trace = profile_step.newest_trace(trace_dir)
+    summary = summarize(host_lines(trace), top)
     if not summary["phases"]:
-        raise RuntimeError(f"the trace {paths[-1]} holds no compile events on the host")
+        raise RuntimeError(f"the trace {trace} holds no compile events on the host")
     summary.update(program=which, lower_s=round(lower_s, 2), compile_s=round(compile_s, 2),
-                   trace=str(Path(paths[-1]).relative_to(out)))
+                   trace=str(Path(trace).relative_to(out)))
     return summary
 
 

@@ -206,7 +206,9 @@ PROGRAMS = ("step", "acting", "raw")
 
 def program(config: Any, which: str) -> tuple[Any, Any]:
     """`(function, first input)` for `--program which`: a jitted function of one argument
-    that it donates and whose result's first item is the next call's argument."""
+    that it donates and whose result's first item is the next call's argument, compiled
+    with the run's XLA options (`train.compiler_options`: its command-buffer schedule), as
+    the update step is."""
     import functools
 
     import jax
@@ -228,7 +230,8 @@ def program(config: Any, which: str) -> tuple[Any, Any]:
                                                     config.unroll_length)[0]
             return ((state, key),)
 
-        return jax.jit(raw, donate_argnums=0), carry
+        return (jax.jit(raw, donate_argnums=0, compiler_options=train.compiler_options(config)),
+                carry)
     state = train.init(config, jax.random.PRNGKey(0))
     if which == "step":
         return ppo_jax.make_update_step(config, donate=True), state
@@ -240,20 +243,30 @@ def program(config: Any, which: str) -> tuple[Any, Any]:
         with jax.named_scope("acting"):
             return collect(state)
 
-    return jax.jit(acting, donate_argnums=0), state
+    return jax.jit(acting, donate_argnums=0,
+                   compiler_options=train.compiler_options(config)), state
+
+
+def newest_trace(trace_dir: Path) -> str:
+    """The newest `*.xplane.pb` the profiler wrote under `trace_dir`.
+
+    Raises:
+      RuntimeError: where it wrote none.
+    """
+    paths = sorted(glob.glob(str(trace_dir / "**" / "*.xplane.pb"), recursive=True),
+                   key=os.path.getmtime)
+    if not paths:
+        raise RuntimeError(f"the profiler wrote no trace under {trace_dir}")
+    return paths[-1]
 
 
 def profile(config: Any, iterations: int, out: Path, which: str = "step") -> dict[str, Any]:
     import jax
 
-    from ppo_jax import train
-
     function, carry = program(config, which)
     carry = jax.block_until_ready(carry)
     t = time.perf_counter()
-    # The raw and acting programs under the step's XLA options (its command-buffer schedule)
-    options = None if which == "step" else train.compiler_options(config) or None
-    compiled = function.lower(carry).compile(options)
+    compiled = function.lower(carry).compile()
     compile_s = time.perf_counter() - t
     names = op_names(compiled.as_text())
     for _ in range(2):  # warm: the first calls may allocate and autotune
@@ -273,18 +286,15 @@ def profile(config: Any, iterations: int, out: Path, which: str = "step") -> dic
             wall.append(time.perf_counter() - t)
     finally:
         jax.profiler.stop_trace()
-    paths = sorted(glob.glob(str(trace_dir / "**" / "*.xplane.pb"), recursive=True),
-                   key=os.path.getmtime)
-    if not paths:
-        raise RuntimeError(f"the profiler wrote no trace under {trace_dir}")
-    events, source = device_events(paths[-1])
+    trace = newest_trace(trace_dir)
+    events, source = device_events(trace)
     if not events:
-        raise RuntimeError(f"the trace {paths[-1]} holds no kernel events (on a GPU: is "
+        raise RuntimeError(f"the trace {trace} holds no kernel events (on a GPU: is "
                            "CUPTI, the profiler's CUDA library, installed?)")
     summary = summarize(events, names, iterations, wall, source)
     summary.update(program=which, compile_s=round(compile_s, 2),
                    steps_per_iteration=config.batch_size,
-                   trace=str(Path(paths[-1]).relative_to(out)))
+                   trace=str(Path(trace).relative_to(out)))
     return summary
 
 

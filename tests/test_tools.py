@@ -1013,7 +1013,7 @@ def test_profile_compile_self_time_and_busy_time_of_nested_events():
     profile = _script("profile_compile")
     # A(0-10) holds B(1-4), which holds C(2-3); D(5-7) is A's too; E(20-22) stands alone.
     events = [("A", 0, 10), ("B", 1, 3), ("C", 2, 1), ("D", 5, 2), ("E", 20, 2)]
-    own = {name: s for name, _, s in profile.self_times(events)}
+    own = {name: s for name, _, _, s in profile.self_times(events)}
     assert own == {"A": 5, "B": 2, "C": 1, "D": 2, "E": 2}
     assert profile.busy_ns(events) == 12 and profile.busy_ns([]) == 0
     assert profile.pool_of("tf_xla-cpu-codegen/-5429732578595025616") == "tf_xla-cpu-codegen"
