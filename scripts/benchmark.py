@@ -172,12 +172,18 @@ def _ppo_settings(row: Row) -> dict[str, Any]:
 
 
 def _compiler_options(row: Row) -> dict[str, Any] | None:
-    """Our config's XLA options (`config.compiler_options`: its command-buffer schedule) for
-    the row's programs it does not compile itself (the raw step, the parts timed alone, the
-    evaluations); Brax's trainer gets them as `XLA_FLAGS`. None where there are none."""
+    """Our config's XLA options (`config.compiler_options`: its command-buffer schedule and
+    LLVM passes) for the row's programs it does not compile itself (the raw step, the parts
+    timed alone, the evaluations); Brax's trainer gets them as `XLA_FLAGS`. None where there
+    are none."""
     from ppo_jax.config import compiler_options
 
     return compiler_options(_ours_config(row)) or None
+
+
+def _flag_value(value: Any) -> str:
+    """An XLA option's value as `XLA_FLAGS` spells it (booleans as true/false)."""
+    return str(value).lower() if isinstance(value, bool) else str(value)
 
 
 def brax_kwargs(row: Row) -> dict[str, Any]:
@@ -731,7 +737,7 @@ def _spawn(kind: str, row: Row, out_dir: Path, timeout_s: float, log,
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     if kind == "brax" and (options := _compiler_options(row)):  # the same XLA options
         env["XLA_FLAGS"] = " ".join([env.get("XLA_FLAGS", ""), *(
-            f"--{name}={value}" for name, value in options.items())]).strip()
+            f"--{name}={_flag_value(value)}" for name, value in options.items())]).strip()
     if cache is not None:
         env["JAX_COMPILATION_CACHE_DIR"] = str(cache)
     status = "ok"

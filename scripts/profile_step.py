@@ -207,8 +207,8 @@ PROGRAMS = ("step", "acting", "raw")
 def program(config: Any, which: str) -> tuple[Any, Any]:
     """`(function, first input)` for `--program which`: a jitted function of one argument
     that it donates and whose result's first item is the next call's argument, compiled
-    with the run's XLA options (`train.compiler_options`: its command-buffer schedule), as
-    the update step is."""
+    with the run's XLA options (`train.compiler_options`: its command-buffer schedule and
+    LLVM passes), as the update step is."""
     import functools
 
     import jax

@@ -516,7 +516,8 @@ def test_benchmark_set_changes_the_preset_in_a_row_of_its_own(tmp_path, monkeypa
     ant = {r.backend: r for r in benchmark.GPU_ROWS if r.env == "ant"}
     generalized, mjx = ant["generalized"], ant["mjx"]
     assert benchmark._compiler_options(generalized) == {
-        "xla_gpu_command_buffer_scheduling_mode": "CONCURRENT"}
+        "xla_gpu_command_buffer_scheduling_mode": "CONCURRENT",
+        "xla_llvm_disable_expensive_passes": True}
     assert benchmark._compiler_options(mjx) is None
     launched = []
     monkeypatch.setattr(benchmark.subprocess, "run", lambda cmd, **kw: launched.append(
@@ -526,8 +527,8 @@ def test_benchmark_set_changes_the_preset_in_a_row_of_its_own(tmp_path, monkeypa
         for kind in ("ours", "brax"):
             benchmark._spawn(kind, row, tmp_path, 10.0, open(os.devnull, "w"))
     dump = "--xla_dump_to=/tmp/somewhere"
-    assert launched == [dump, f"{dump} --xla_gpu_command_buffer_scheduling_mode=CONCURRENT",
-                        dump, dump], launched
+    assert launched == [dump, f"{dump} --xla_gpu_command_buffer_scheduling_mode=CONCURRENT "
+                        "--xla_llvm_disable_expensive_passes=true", dump, dump], launched
     # The row travels to the worker as JSON and comes back whole.
     row = benchmark.Row(**json.loads(json.dumps(dataclasses.asdict(seen[0]))))
     assert benchmark._ours_config(row) == config

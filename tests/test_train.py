@@ -423,6 +423,9 @@ def test_a_preset_takes_its_backend_s_fields_under_the_caller_s():
     schedules = {backend: ppo_jax.make_config("brax_halfcheetah", backend=backend)
                  .command_buffer_scheduling for backend in ("generalized", "mjx")}
     assert schedules == {"generalized": "CONCURRENT", "mjx": "default"}, schedules
+    passes = {backend: ppo_jax.make_config("brax_ant", backend=backend).llvm_expensive_passes
+              for backend in ("generalized", "mjx")}
+    assert passes == {"generalized": False, "mjx": True}, passes
     # A run that names no backend gets its env's default one's fields (Brax's: generalized).
     assert ppo_jax.make_config("brax_ant").command_buffer_scheduling == "CONCURRENT"
     assert ppo_jax.make_config("brax_halfcheetah").command_buffer_scheduling == "CONCURRENT"
@@ -572,6 +575,30 @@ def test_the_command_buffer_schedule_reaches_the_step_s_and_the_evaluator_s_comp
             patch.setattr(module, "compiler_options", lambda c: bogus)
             with pytest.raises(Exception, match="NO_SUCH_MODE"):
                 build()
+
+
+def test_without_llvm_s_expensive_passes_the_step_computes_the_same():
+    """`llvm_expensive_passes=False` becomes an XLA option of the step's and the evaluator's
+    compiles (with the schedule beside it where one is set), which the CPU's compiler reads
+    too: the iteration it compiles computes what XLA's default one does."""
+    from ppo_jax import evaluate, train
+    config = _config(llvm_expensive_passes=False)
+    assert train.compiler_options(config) == {"xla_llvm_disable_expensive_passes": True}
+    assert train.compiler_options(config.replace(command_buffer_scheduling="CONCURRENT")) == {
+        "xla_gpu_command_buffer_scheduling_mode": "CONCURRENT",
+        "xla_llvm_disable_expensive_passes": True}
+    state = ppo_jax.init(config, 0)
+    ours = _numpy_leaves(ppo_jax.make_update_step(config)(state))
+    plain = _numpy_leaves(ppo_jax.make_update_step(_config())(state))
+    for a, b in zip(ours, plain, strict=True):
+        if np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+        else:
+            np.testing.assert_array_equal(a, b)
+    evaluator_args = (state.params, state.obs_stats, jax.random.key(1))
+    returns = [np.asarray(evaluate.make_evaluator(c, num_episodes=2)(*evaluator_args)["returns"])
+               for c in (config, _config())]
+    np.testing.assert_allclose(returns[0], returns[1], rtol=1e-5)
 
 
 @pytest.mark.parametrize("platform", ["cpu", "gpu", "tpu"])

@@ -131,6 +131,12 @@ class PPOConfig:
         "'default' keeps XLA's own (LHS, the latency-hiding scheduler's order), 'CONCURRENT' "
         "lets kernels that share no buffer run side by side, 'SERIALIZE' one after another; "
         "a speed knob only (the same kernels in another order), ignored off GPUs")
+    llvm_expensive_passes: bool = _field(
+        True, "run LLVM's expensive optimisation passes on the kernels XLA generates for the "
+        "run's programs, the update step and the evaluator (XLA's default); False skips them "
+        "(--xla_llvm_disable_expensive_passes; train.compiler_options) for a shorter compile: "
+        "a start-up knob only, the same computation; read by XLA on the CPU and on GPUs, "
+        "where ptxas still optimises the generated code")
     short_init_compile: bool = _field(True, "compile init's program, which runs once, for a "
                                       "short compile (train.init_compiler_options: on the "
                                       "CPU no LLVM optimisation, on GPUs no GEMM "
@@ -311,11 +317,15 @@ class PPOConfig:
 def compiler_options(config: PPOConfig) -> dict[str, Any]:
     """XLA options for a run's programs (the update step and the evaluator; pass them to
     your own `jax.jit` of `train.make_train`): `config.command_buffer_scheduling` where it
-    is not "default". XLA reads them on every platform and uses them on GPUs only, so a CPU
-    run compiles the same way as without them."""
-    if config.command_buffer_scheduling == "default":
-        return {}
-    return {"xla_gpu_command_buffer_scheduling_mode": config.command_buffer_scheduling}
+    is not "default" (XLA reads it on every platform and uses it on GPUs only), and no
+    expensive LLVM passes where `config.llvm_expensive_passes` is off (on every platform).
+    Empty where the config keeps XLA's defaults."""
+    options: dict[str, Any] = {}
+    if config.command_buffer_scheduling != "default":
+        options["xla_gpu_command_buffer_scheduling_mode"] = config.command_buffer_scheduling
+    if not config.llvm_expensive_passes:
+        options["xla_llvm_disable_expensive_passes"] = True
+    return options
 
 
 def _check(ok: bool, field: str, message: str) -> None:
@@ -601,8 +611,13 @@ PRESET_BACKEND_FIELDS: dict[str, dict[str, dict[str, Any]]] = {
     # command_buffer_scheduling="CONCURRENT" (H200, 2026-12-25, a process each); on mjx the
     # same schedule slowed the physics more than it sped up SGD (1,208,101 -> 1,152,924),
     # so mjx keeps XLA's own (benchmarks/RESULTS.md, "XLA's command-buffer schedule").
+    # Without LLVM's expensive passes generalized Ant's update step compiled in 13.3 s
+    # against 18.9 s and the first iteration came at 22.0 s against 30.2 s, at the same
+    # speed (1,031,263 against 1,021,207 steps/s; H200, 2026-12-25, a process each;
+    # benchmarks/RESULTS.md, "LLVM's expensive passes"). mjx is not measured yet.
     "brax_ant": {"mjx": dict(reset="random"),
-                 "generalized": dict(command_buffer_scheduling="CONCURRENT")},
+                 "generalized": dict(command_buffer_scheduling="CONCURRENT",
+                                     llvm_expensive_passes=False)},
     # The same on generalized HalfCheetah: 431,521 -> 500,363 steps/s, the raw step 573,648
     # -> 619,052 under the same schedule (H200, 2026-12-25, a process each); mjx
     # HalfCheetah under CONCURRENT is not measured, so it keeps XLA's own.

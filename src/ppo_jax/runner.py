@@ -58,7 +58,7 @@ TENSORBOARD_DIR = "tensorboard"
 # saved, never the learning.
 RESUMABLE_CHANGES = ("log_every", "eval_every", "eval_episodes", "checkpoint_every",
                      "keep_checkpoints", "devices", "short_init_compile", "lower_step_first",
-                     "command_buffer_scheduling")
+                     "command_buffer_scheduling", "llvm_expensive_passes")
 # Per-iteration metrics that are summed over a log window (episode counts and sums) or
 # whose last value is logged; every other metric is averaged over the window.
 _SUM_KEYS = ("episodes", "episode_return_sum", "episode_length_sum", "nan_episodes")

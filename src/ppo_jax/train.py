@@ -506,9 +506,10 @@ def make_update_step(config: PPOConfig, *, mesh: Mesh | None = None, donate: boo
 
     The env and networks are built once here; the returned function is jitted and, for a
     given config, compiles on its first call only. It is a top-level program: it carries
-    `compiler_options(config)` (XLA's command-buffer schedule, where the config sets one),
-    which JAX refuses on a jit nested in another, so to step inside your own `jit`, `vmap`
-    or `scan`, use `update_step_fn` and give your outer `jit` those options.
+    `compiler_options(config)` (XLA's command-buffer schedule and LLVM passes, where the
+    config sets them), which JAX refuses on a jit nested in another, so to step inside your
+    own `jit`, `vmap` or `scan`, use `update_step_fn` and give your outer `jit` those
+    options.
 
     Args:
       config: the run's config.
