@@ -135,8 +135,8 @@ class PPOConfig:
         True, "run LLVM's expensive optimisation passes on the kernels XLA generates for the "
         "run's programs, the update step and the evaluator (XLA's default); False skips them "
         "(--xla_llvm_disable_expensive_passes; train.compiler_options) for a shorter compile: "
-        "a start-up knob only, the same computation; read by XLA on the CPU and on GPUs, "
-        "where ptxas still optimises the generated code")
+        "a start-up knob only, the same computation up to float rounding; read by XLA on the "
+        "CPU and on GPUs, where ptxas still optimises the generated code")
     short_init_compile: bool = _field(True, "compile init's program, which runs once, for a "
                                       "short compile (train.init_compiler_options: on the "
                                       "CPU no LLVM optimisation, on GPUs no GEMM "
@@ -611,9 +611,10 @@ PRESET_BACKEND_FIELDS: dict[str, dict[str, dict[str, Any]]] = {
     # command_buffer_scheduling="CONCURRENT" (H200, 2026-12-25, a process each); on mjx the
     # same schedule slowed the physics more than it sped up SGD (1,208,101 -> 1,152,924),
     # so mjx keeps XLA's own (benchmarks/RESULTS.md, "XLA's command-buffer schedule").
-    # Without LLVM's expensive passes generalized Ant's update step compiled in 13.3 s
-    # against 18.9 s and the first iteration came at 22.0 s against 30.2 s, at the same
-    # speed (1,031,263 against 1,021,207 steps/s; H200, 2026-12-25, a process each;
+    # Without LLVM's expensive passes generalized Ant's update step compiled in 11.3 s
+    # against 16.5 s and the first iteration came at 22.0 s against 30.2 s, at the same
+    # speed (1,031,263 against 1,021,207 steps/s; H200, 2026-12-25, one process each, so
+    # the flag's share of the gain is not separated from the spread between processes;
     # benchmarks/RESULTS.md, "LLVM's expensive passes"). mjx is not measured yet.
     "brax_ant": {"mjx": dict(reset="random"),
                  "generalized": dict(command_buffer_scheduling="CONCURRENT",
